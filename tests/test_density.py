@@ -1,0 +1,86 @@
+"""Summation density (eq. 4) and its rate (eq. 35) against independent computations."""
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from vsph_jax import boundaries
+from vsph_jax.density import density_rate, summation_density
+from vsph_jax.kernels import CubicSpline, WendlandC2
+from vsph_jax.neighbors import make_space, neighbor_search, pairs_of
+
+import reference
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("fmt", ["dense", "sparse"])
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_lattice_density_equals_independent_sum(dim, fmt, dtype, tol):
+    dx, n = 0.1, 8 if dim == 2 else 6
+    L = n * dx
+    pos = boundaries.lattice([0.0] * dim, [L] * dim, dx)
+    h = 1.3 * dx
+    space = make_space([0.0] * dim, [L] * dim, [True] * dim, margin=0.0)
+    search = neighbor_search(space, 2 * h, 0.1 * h, format=fmt)
+    x = jnp.asarray(pos, dtype)
+    nbrs = search.allocate(x)
+    m = jnp.full((pos.shape[0],), 1.0, dtype)
+    rho = summation_density(x, m, pairs_of(nbrs), space, CubicSpline(dim=dim), jnp.asarray(h, dtype))
+    # independent: sum over the infinite lattice of W(|k| dx) (all particles equal)
+    k = np.arange(-4, 5) * dx
+    offs = np.stack(np.meshgrid(*[k] * dim, indexing="ij"), -1).reshape(-1, dim)
+    expected = np.sum(reference.cubic_spline(np.linalg.norm(offs, axis=-1), h, dim))
+    np.testing.assert_allclose(np.asarray(rho), expected, rtol=tol[dtype]["rel"])
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_lattice_mass_gives_rest_density(dim):
+    for kernel in (CubicSpline(dim=dim), WendlandC2(dim=dim)):
+        dx, h, rho0 = 0.05, 0.065, 1000.0
+        m = boundaries.lattice_mass(kernel, h, dx, rho0)
+        n = 8 if dim == 2 else 6
+        L = n * dx
+        pos = jnp.asarray(boundaries.lattice([0.0] * dim, [L] * dim, dx))
+        space = make_space([0.0] * dim, [L] * dim, [True] * dim, margin=0.0)
+        nbrs = neighbor_search(space, 2 * h, 0.0).allocate(pos)
+        rho = summation_density(pos, jnp.full((pos.shape[0],), m), pairs_of(nbrs), space, kernel, jnp.asarray(h))
+        np.testing.assert_allclose(np.asarray(rho), rho0, rtol=1e-12)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_random_density_and_rate_match_brute_force(dim):
+    rng = np.random.default_rng(3)
+    n, L = 150 if dim == 2 else 200, 1.0
+    pos = rng.uniform(0, L, size=(n, dim))
+    vel = rng.normal(size=(n, dim))
+    mass = rng.uniform(0.5, 1.5, size=n)
+    h = 0.12 if dim == 2 else 0.18
+    space = make_space([0.0] * dim, [L] * dim, [True] + [False] * (dim - 1), margin=0.5)
+    lengths = [L] + [None] * (dim - 1)
+    for fmt in ("dense", "sparse"):
+        search = neighbor_search(space, 2 * h, 0.05, format=fmt)
+        nbrs = search.allocate(jnp.asarray(pos))
+        pairs = pairs_of(nbrs)
+        rho = summation_density(jnp.asarray(pos), jnp.asarray(mass), pairs, space, CubicSpline(dim=dim), jnp.asarray(h))
+        np.testing.assert_allclose(np.asarray(rho), reference.density(pos, mass, h, lengths), rtol=1e-12)
+        rate = density_rate(jnp.asarray(pos), jnp.asarray(vel), jnp.asarray(mass), pairs, space, CubicSpline(dim=dim),
+                            jnp.asarray(h))
+        g = reference.grad_w(reference.displacements(pos, lengths), h, dim)
+        v_ab = vel[:, None, :] - vel[None, :, :]
+        expected = np.einsum("b,abk,abk->a", mass, g, v_ab)  # eq. (35)
+        np.testing.assert_allclose(np.asarray(rate), expected, rtol=1e-10, atol=1e-10 * np.abs(expected).max())
+
+
+def test_pairs_beyond_support_are_masked():
+    """jax-md keeps pairs out to cutoff + skin; a huge skin must not change the density."""
+    rng = np.random.default_rng(0)
+    pos = jnp.asarray(rng.uniform(0, 1, size=(120, 2)))
+    space = make_space([0.0, 0.0], [1.0, 1.0], [True, True], margin=0.0)
+    h = jnp.asarray(0.05)
+    k = CubicSpline(dim=2)
+    m = jnp.ones((120,))
+    tight = summation_density(pos, m, pairs_of(neighbor_search(space, 0.1, 0.0).allocate(pos)), space, k, h)
+    loose = summation_density(pos, m, pairs_of(neighbor_search(space, 0.1, 0.2).allocate(pos)), space, k, h)
+    np.testing.assert_allclose(np.asarray(loose), np.asarray(tight), rtol=1e-14)

@@ -1,0 +1,124 @@
+r"""SPH interpolation kernels.
+
+Contract: a kernel is an immutable :class:`equinox.Module` whose only field is the
+static spatial dimension ``dim``. The smoothing length ``h`` is *not* stored in the
+kernel: it is passed as a (differentiable) array argument, so ``jax.grad`` with
+respect to ``h`` works and changing ``h`` does not recompile. Every kernel has
+compact support of radius ``2 h`` and integrates to one over :math:`\mathbb{R}^d`.
+
+Distances are computed with the double-``where`` safe norm, so ``W`` and its
+gradient are finite (and the gradient is zero) at ``r = 0``.
+
+References:
+    Kulasegaram & Bonet, eq. (3) (cubic spline); Wendland (1995), Dehnen & Aly
+    (2012) for the C2 kernel and its normalisation.
+"""
+from __future__ import annotations
+
+import abc
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+__all__ = ["Kernel", "CubicSpline", "WendlandC2", "safe_norm"]
+
+
+def safe_norm(x: jax.Array, axis: int = -1) -> jax.Array:
+    r"""Euclidean norm with a finite (zero) gradient at the origin.
+
+    The double-``where`` trick: the square root is never evaluated at zero, so
+    reverse-mode autodiff does not produce ``0 * inf = NaN``.
+    """
+    r2 = jnp.sum(x * x, axis=axis)
+    positive = r2 > 0
+    safe_r2 = jnp.where(positive, r2, jnp.ones_like(r2))
+    return jnp.where(positive, jnp.sqrt(safe_r2), jnp.zeros_like(r2))
+
+
+class Kernel(eqx.Module):
+    r"""Abstract radial kernel :math:`W(r, h) = \sigma_d h^{-d} f(r/h)`, support ``2h``.
+
+    Subclasses implement the shape function :meth:`shape` of ``q = r/h`` and the
+    normalisation :meth:`sigma` for ``d = 1, 2, 3``.
+    """
+
+    dim: int = eqx.field(static=True)
+
+    support: float = eqx.field(static=True, default=2.0)
+
+    def __check_init__(self):
+        if self.dim not in (1, 2, 3):
+            raise ValueError(f"kernel dim must be 1, 2 or 3, got dim={self.dim!r}")
+
+    @abc.abstractmethod
+    def shape(self, q: jax.Array) -> jax.Array:
+        """Dimensionless shape function f(q), zero for q >= 2."""
+
+    @abc.abstractmethod
+    def sigma(self) -> float:
+        """Normalisation constant sigma_d so that the kernel integrates to one."""
+
+    def __call__(self, r: jax.Array, h: jax.Array) -> jax.Array:
+        r"""Kernel value :math:`W(r, h)` for distances ``r`` (any shape), scalar ``h``."""
+        q = r / h
+        return self.sigma() / h**self.dim * self.shape(q)
+
+    def of_displacement(self, dx: jax.Array, h: jax.Array) -> jax.Array:
+        """Kernel value from a displacement vector ``dx`` of shape (..., dim)."""
+        return self(safe_norm(dx), h)
+
+    def dw_dr(self, r: jax.Array, h: jax.Array) -> jax.Array:
+        """Radial derivative dW/dr (by forward-mode autodiff of the shape function)."""
+        q = r / h
+        _, df = jax.jvp(self.shape, (q,), (jnp.ones_like(q),))
+        return self.sigma() / h ** (self.dim + 1) * df
+
+    def gradient(self, dx: jax.Array, h: jax.Array) -> jax.Array:
+        r"""Kernel gradient :math:`\nabla W(\mathbf{x}) = W'(r)\,\mathbf{x}/r`, zero at r = 0."""
+        r = safe_norm(dx)
+        positive = r > 0
+        inv_r = jnp.where(positive, 1.0 / jnp.where(positive, r, 1.0), 0.0)
+        return (self.dw_dr(r, h) * inv_r)[..., None] * dx
+
+    def cutoff(self, h) -> float:
+        """Support radius (a Python float, for neighbour-list allocation)."""
+        return float(self.support * h)
+
+
+class CubicSpline(Kernel):
+    r"""The cubic B-spline of eq. (3):
+
+    .. math::
+        W = \frac{c}{h^d}\begin{cases} 1 - \tfrac32 q^2 + \tfrac34 q^3 & q \le 1\\
+        \tfrac14 (2-q)^3 & 1 < q \le 2 \\ 0 & q > 2\end{cases}
+
+    with :math:`c = 2/3,\ 10/(7\pi),\ 1/\pi` in 1, 2, 3 dimensions.
+    """
+
+    def shape(self, q):
+        inner = 1.0 - 1.5 * q**2 + 0.75 * q**3
+        two_minus = jnp.maximum(2.0 - q, 0.0)
+        outer = 0.25 * two_minus**3
+        return jnp.where(q <= 1.0, inner, outer)
+
+    def sigma(self):
+        return {1: 2.0 / 3.0, 2: 10.0 / (7.0 * math.pi), 3: 1.0 / math.pi}[self.dim]
+
+
+class WendlandC2(Kernel):
+    r"""Wendland C2 kernel with support ``2h``.
+
+    d = 2, 3: :math:`f(q) = (1 - q/2)^4 (2q + 1)`, :math:`\sigma = 7/(4\pi),\ 21/(16\pi)`;
+    d = 1: :math:`f(q) = (1 - q/2)^3 (3q/2 + 1)`, :math:`\sigma = 5/8`.
+    """
+
+    def shape(self, q):
+        s = jnp.maximum(1.0 - 0.5 * q, 0.0)
+        if self.dim == 1:
+            return s**3 * (1.5 * q + 1.0)
+        return s**4 * (2.0 * q + 1.0)
+
+    def sigma(self):
+        return {1: 5.0 / 8.0, 2: 7.0 / (4.0 * math.pi), 3: 21.0 / (16.0 * math.pi)}[self.dim]

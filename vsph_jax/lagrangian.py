@@ -1,0 +1,328 @@
+r"""The discrete Lagrangian (eqs. 6, 16, 23), its energy terms and the dissipation.
+
+Contract: the model is one pytree (:class:`Model`) whose array leaves are the
+physical parameters (``h``, rest density, gravity, bulk modulus, viscosity, ...);
+each physics term is a strategy object, present only if the scene needs it (a
+term set to ``None`` or left out of ``dissipation`` costs nothing). Every force of
+the solvers is a derivative of the functions in this module, taken by JAX:
+
+* conservative forces: :math:`-\partial\Pi/\partial\mathbf{x}` by ``jax.grad`` of
+  :func:`potential_energy` (never a hand-written pressure loop);
+* viscous forces: :math:`-\partial R/\partial\mathbf{v}` of a Rayleigh dissipation
+  function (Lagrange-d'Alembert principle), by ``jax.grad`` of
+  :func:`rayleigh_dissipation`.
+
+Energy terms (sums over particles ``a``, reference volume :math:`V^0_a = m_a/\rho_0`):
+
+.. math::
+    K = \tfrac12\sum_a m_a |\mathbf{v}_a|^2, \qquad
+    \Pi_{ext} = -\sum_a m_a\,\mathbf{g}\cdot\mathbf{x}_a, \qquad
+    \Pi_{iso} = 0\ \text{(Newtonian fluid)},
+
+.. math::
+    \Pi_{vol} = \sum_a V^0_a\,\psi(J_a), \quad J_a = \rho_0/\rho_a .
+
+With the quadratic complementary energy of eqs. (14)-(15), eliminating p by its
+stationarity condition :math:`p = k (J - 1)` gives :math:`\psi = \tfrac12 k (J-1)^2`
+(:class:`QuadraticEnergy`); :class:`TaitEnergy` is the energy whose derivative is
+Tait's equation of state. The paper's p is a tension-positive stress: the pressure
+used everywhere here is :math:`P = -p = -\psi'(J)`.
+
+The force that :func:`potential_energy` yields by autodiff, written out (eq. 31 with
+a finite bulk modulus, checked in ``tests/test_lagrangian.py``):
+
+.. math::
+    \mathbf{f}_a = -\frac{\partial \Pi_{vol}}{\partial \mathbf{x}_a}
+    = -m_a\sum_b m_b\Big(\frac{P_a}{\rho_a^2} + \frac{P_b}{\rho_b^2}\Big)\nabla_a W_{ab}.
+
+Walls. Wall particles are fixed or moving with a prescribed velocity: they are
+holonomic constraints, not degrees of freedom. They carry mass (they enter every
+fluid density) and, so that the pair force above is symmetric at the wall, they
+carry volumetric energy too, with the density ``rho_w + delta_w`` where
+:math:`\delta_w` restores the support that a wall of few layers lacks. Wall
+pressure is never negative (a wall does not pull the fluid). Forces on wall
+particles are discarded by the integrators.
+
+Free surface (weakly compressible scheme). Fluid particles near a free surface have
+deficient kernel support and so :math:`\rho < \rho_0`; unless ``allow_tension`` is
+set, the energy is flat for :math:`J > 1` (P = 0 there), which keeps the energy C1.
+
+References:
+    Kulasegaram & Bonet, eqs. (5)-(16), (21)-(23), (31); Bonet & Lok (1999);
+    Morris, Fox & Zhu (1997) for the laminar viscosity; Monaghan (1992, 1994) for
+    the artificial viscosity.
+"""
+from __future__ import annotations
+
+import abc
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from .density import PairGeometry, density_from_geometry, pair_geometry
+from .kernels import Kernel
+from .neighbors import Pairs, Space
+from .particles import Particles
+
+__all__ = [
+    "VolumetricEnergy",
+    "TaitEnergy",
+    "QuadraticEnergy",
+    "Dissipation",
+    "MorrisViscosity",
+    "ArtificialViscosity",
+    "Model",
+    "System",
+    "kinetic_energy",
+    "external_energy",
+    "isochoric_energy",
+    "volumetric_energy",
+    "potential_energy",
+    "lagrangian",
+    "discrete_lagrangian",
+    "rayleigh_dissipation",
+    "pressure",
+    "density",
+]
+
+
+# --------------------------------------------------------------------------- terms
+class VolumetricEnergy(eqx.Module):
+    r"""Abstract volumetric strain-energy density :math:`\psi(J)` per reference volume."""
+
+    allow_tension: bool = eqx.field(static=True, default=False)
+
+    @abc.abstractmethod
+    def psi(self, J: jax.Array) -> jax.Array:
+        """Energy density, with psi(1) = psi'(1) = 0."""
+
+    @abc.abstractmethod
+    def sound_speed(self, rest_density) -> jax.Array:
+        """Speed of sound at rest, sqrt(K / rho0) with K the bulk modulus at J = 1."""
+
+    def pressure(self, J: jax.Array) -> jax.Array:
+        """Raw pressure P = -psi'(J), by forward-mode autodiff (elementwise)."""
+        return -jax.jvp(self.psi, (J,), (jnp.ones_like(J),))[1]
+
+
+class TaitEnergy(VolumetricEnergy):
+    r"""Tait's equation of state :math:`P = B((\rho/\rho_0)^\gamma - 1) = B(J^{-\gamma} - 1)`.
+
+    Its energy density, :math:`\psi = -\int_1^J P\,dJ`, is
+
+    .. math:: \psi(J) = B\Big(\frac{J^{1-\gamma} - 1}{\gamma - 1} + J - 1\Big).
+    """
+
+    stiffness: jax.Array = 0.0
+    gamma: jax.Array = 7.0
+
+    def __check_init__(self):
+        if isinstance(self.stiffness, (int, float)) and not self.stiffness > 0:
+            raise ValueError(f"TaitEnergy.stiffness must be positive, got {self.stiffness!r}")
+
+    @classmethod
+    def from_sound_speed(cls, sound_speed, rest_density, gamma=7.0, allow_tension=False):
+        """B = rho0 c^2 / gamma, so that c^2 = dP/drho at rest."""
+        c = jnp.asarray(sound_speed)
+        stiffness = jnp.asarray(rest_density) * c**2 / gamma
+        return cls(allow_tension=allow_tension, stiffness=stiffness, gamma=jnp.asarray(gamma, stiffness.dtype))
+
+    def psi(self, J):
+        g = self.gamma
+        return self.stiffness * ((J ** (1.0 - g) - 1.0) / (g - 1.0) + J - 1.0)
+
+    def sound_speed(self, rest_density):
+        return jnp.sqrt(self.stiffness * self.gamma / rest_density)
+
+
+class QuadraticEnergy(VolumetricEnergy):
+    r"""Eqs. (14)-(15) with finite bulk modulus k: :math:`\psi = \tfrac12 k (J-1)^2`, P = k(1 - J)."""
+
+    bulk_modulus: jax.Array = 0.0
+
+    def psi(self, J):
+        return 0.5 * self.bulk_modulus * (J - 1.0) ** 2
+
+    def sound_speed(self, rest_density):
+        return jnp.sqrt(self.bulk_modulus / rest_density)
+
+
+class Dissipation(eqx.Module):
+    """Abstract Rayleigh dissipation function R(v) >= 0 at a fixed configuration."""
+
+    @abc.abstractmethod
+    def __call__(self, geom: PairGeometry, velocity, rho, particles: Particles, model: "Model") -> jax.Array:
+        ...
+
+
+def _pair_terms(geom: PairGeometry, velocity, particles: Particles, model: "Model"):
+    pairs = geom.pairs
+    v_ab = pairs.of_i(velocity) - pairs.of_j(velocity)
+    dwdr = model.kernel.dw_dr(geom.r, model.h)
+    m_i, m_j = pairs.of_i(particles.mass), pairs.of_j(particles.mass)
+    fluid = particles.fluid
+    fluid_i, fluid_j = pairs.of_i(fluid), pairs.of_j(fluid)
+    eta2 = 0.01 * model.h**2
+    return pairs, v_ab, dwdr, m_i * m_j, fluid_i, fluid_j, eta2
+
+
+class MorrisViscosity(Dissipation):
+    r"""Laminar viscosity of Morris et al. (1997) as a Rayleigh function.
+
+    .. math::
+        R = \frac14\sum_a\sum_b c_{ab}|\mathbf{v}_{ab}|^2,\quad
+        c_{ab} = m_a m_b\,\frac{\nu(\rho_a+\rho_b)}{\rho_a\rho_b}\,
+        \frac{-r_{ab}W'(r_{ab})}{r_{ab}^2 + 0.01h^2} \ge 0,
+
+    whose velocity gradient is Morris's force
+    :math:`-\partial R/\partial \mathbf{v}_a = -\sum_b c_{ab}\mathbf{v}_{ab}`.
+    ``no_slip=False`` drops the fluid-wall pairs (free-slip walls).
+    """
+
+    viscosity: jax.Array = 0.0
+    no_slip: bool = eqx.field(static=True, default=True)
+
+    def __call__(self, geom, velocity, rho, particles, model):
+        pairs, v_ab, dwdr, mm, fi, fj, eta2 = _pair_terms(geom, velocity, particles, model)
+        rho_i, rho_j = pairs.of_i(rho), pairs.of_j(rho)
+        active = geom.mask & (fi | fj)
+        if not self.no_slip:
+            active = active & fi & fj
+        c = mm * self.viscosity * (rho_i + rho_j) / (rho_i * rho_j) * (-geom.r * dwdr) / (geom.r**2 + eta2)
+        return 0.25 * jnp.sum(jnp.where(active, c * jnp.sum(v_ab * v_ab, axis=-1), 0.0))
+
+
+class ArtificialViscosity(Dissipation):
+    r"""Monaghan's artificial viscosity (approaching pairs only) as a Rayleigh function.
+
+    .. math::
+        R = \frac14\sum_a\sum_b C_{ab}\min(\mathbf{v}_{ab}\cdot\mathbf{x}_{ab}, 0)^2,\quad
+        C_{ab} = m_a m_b\,\frac{\alpha c h}{\bar\rho_{ab}}\,\frac{-W'(r)/r}{r^2 + 0.01h^2},
+
+    whose velocity gradient is :math:`m_a\sum_b m_b \Pi_{ab}\nabla_a W_{ab}` with
+    :math:`\Pi_{ab} = -\alpha c h\,\mu_{ab}/\bar\rho_{ab}`.
+    """
+
+    alpha: jax.Array = 0.0
+    sound_speed: jax.Array = 0.0
+
+    def __call__(self, geom, velocity, rho, particles, model):
+        pairs, v_ab, dwdr, mm, fi, fj, eta2 = _pair_terms(geom, velocity, particles, model)
+        rho_bar = 0.5 * (pairs.of_i(rho) + pairs.of_j(rho))
+        active = geom.mask & (fi | fj)
+        safe_r = jnp.where(geom.r > 0, geom.r, 1.0)
+        c = mm * self.alpha * self.sound_speed * model.h / rho_bar * (-dwdr / safe_r) / (geom.r**2 + eta2)
+        vx = jnp.minimum(jnp.sum(v_ab * geom.dx, axis=-1), 0.0)
+        return 0.25 * jnp.sum(jnp.where(active & (geom.r > 0), c * vx**2, 0.0))
+
+
+class Model(eqx.Module):
+    """Physical model: kernel, smoothing length, rest density and the physics terms.
+
+    ``volumetric=None`` means incompressible (the projection method supplies the
+    pressure); ``gravity=None`` means no body force.
+    """
+
+    kernel: Kernel
+    h: jax.Array
+    rest_density: jax.Array
+    volumetric: VolumetricEnergy | None = None
+    gravity: jax.Array | None = None
+    dissipation: tuple = ()
+
+    def sound_speed(self) -> jax.Array:
+        if self.volumetric is None:
+            raise ValueError("an incompressible model (volumetric=None) has no sound speed")
+        return self.volumetric.sound_speed(self.rest_density)
+
+
+class System(eqx.Module):
+    """Everything a step needs besides the state: particles, model and (static) space."""
+
+    particles: Particles
+    model: Model
+    space: Space = eqx.field(static=True)
+
+
+# ----------------------------------------------------------------------- energies
+def density(position, system: System, pairs: Pairs) -> jax.Array:
+    """Summation density of eq. (4) with the wall offset."""
+    geom = pair_geometry(position, pairs, system.space, system.model.kernel, system.model.h)
+    return density_from_geometry(geom, system.particles.mass, system.model.kernel, system.model.h,
+                                 system.particles.density_offset)
+
+
+def kinetic_energy(velocity, particles: Particles) -> jax.Array:
+    """K = 1/2 sum_a m_a |v_a|^2 over fluid particles (walls are prescribed)."""
+    m = jnp.where(particles.fluid, particles.mass, 0.0)
+    return 0.5 * jnp.sum(m * jnp.sum(velocity * velocity, axis=-1))
+
+
+def external_energy(position, system: System) -> jax.Array:
+    r"""Pi_ext = -sum_a m_a g . x_a over fluid particles (zero without gravity)."""
+    g = system.model.gravity
+    if g is None:
+        return jnp.zeros((), position.dtype)
+    m = jnp.where(system.particles.fluid, system.particles.mass, 0.0)
+    return -jnp.sum(m * (position @ g))
+
+
+def isochoric_energy(position, system: System) -> jax.Array:
+    """Pi_iso = 0 for a Newtonian fluid (its deviatoric stress is purely viscous)."""
+    return jnp.zeros((), position.dtype)
+
+
+def _tension_kept(J, system: System):
+    vol = system.model.volumetric
+    tension_ok = system.particles.fluid & vol.allow_tension
+    return (J <= 1.0) | tension_ok
+
+
+def volumetric_energy(rho, system: System) -> jax.Array:
+    """Pi_vol = sum_a V0_a psi(J_a), fluid and wall particles (see module docstring)."""
+    vol = system.model.volumetric
+    if vol is None:
+        return jnp.zeros((), rho.dtype)
+    rho0 = system.model.rest_density
+    J = rho0 / rho
+    psi = jnp.where(_tension_kept(J, system), vol.psi(J), 0.0)
+    return jnp.sum(system.particles.mass / rho0 * psi)
+
+
+def pressure(rho, system: System) -> jax.Array:
+    """P = -psi'(J) (zero where tension is not allowed); zeros for incompressible models."""
+    vol = system.model.volumetric
+    if vol is None:
+        return jnp.zeros_like(rho)
+    J = system.model.rest_density / rho
+    return jnp.where(_tension_kept(J, system), vol.pressure(J), 0.0)
+
+
+def potential_energy(position, system: System, pairs: Pairs):
+    """Pi = Pi_iso + Pi_vol + Pi_ext at ``position``; returns (Pi, rho)."""
+    rho = density(position, system, pairs)
+    total = isochoric_energy(position, system) + volumetric_energy(rho, system) + external_energy(position, system)
+    return total, rho
+
+
+def lagrangian(position, velocity, system: System, pairs: Pairs):
+    r"""L(x_n, v^{n+1/2}) = K(v^{n+1/2}) - Pi(x_n): the integrand of eq. (6); returns (L, rho)."""
+    pi, rho = potential_energy(position, system, pairs)
+    return kinetic_energy(velocity, system.particles) - pi, rho
+
+
+def discrete_lagrangian(x_n, x_next, system: System, pairs: Pairs, dt) -> jax.Array:
+    r"""Eq. (6): :math:`L_{n,n+1} = \Delta t\,[\tfrac12 M(v,v) - \Pi(x_n)]`, v = (x_{n+1} - x_n)/dt."""
+    d = x_n.shape[-1]
+    v = jax.vmap(system.space.displacement)(x_next.reshape(-1, d), x_n.reshape(-1, d)).reshape(x_n.shape) / dt
+    return dt * lagrangian(x_n, v, system, pairs)[0]
+
+
+def rayleigh_dissipation(position, velocity, system: System, pairs: Pairs, rho) -> jax.Array:
+    """Sum of the model's Rayleigh functions R(x, v) at densities ``rho``."""
+    model = system.model
+    if not model.dissipation:
+        return jnp.zeros((), velocity.dtype)
+    geom = pair_geometry(position, pairs, system.space, model.kernel, model.h)
+    return sum(term(geom, velocity, rho, system.particles, model) for term in model.dissipation)

@@ -1,0 +1,261 @@
+r"""Spaces and neighbour lists: the only module that imports jax-md.
+
+Contract:
+    * A :class:`Space` describes an axis-aligned domain ``[lower, upper)`` that is
+      periodic along chosen axes. Displacements are jax-md's ``space.periodic``
+      minimum-image displacements over an *extended* box: along a bounded axis the
+      box is the domain plus the wall layers plus a gap wider than the neighbour
+      cutoff, so no particle ever sees a periodic image across a bounded axis.
+      One code path serves periodic, bounded and mixed scenes.
+    * :class:`NeighborSearch` wraps ``partition.neighbor_list``. ``allocate`` runs
+      outside ``jit``; ``update`` runs inside it and the returned list reports
+      overflow through :func:`did_overflow`, which the driver checks after every
+      chunk of steps (see :mod:`vsph_jax.driver`).
+    * jax-md keeps every pair out to ``cutoff + skin``; :class:`Pairs` exposes the
+      raw candidate pairs with a validity mask (padding removed). Distance masking
+      beyond the kernel support is done by the caller (:mod:`vsph_jax.density`).
+
+We spell it ``neighbor``, as jax-md does.
+
+References:
+    Schoenholz & Cubuk, JAX MD (2020), ``jax_md.space`` and ``jax_md.partition``.
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = [
+    "Space",
+    "make_space",
+    "NeighborSearch",
+    "neighbor_search",
+    "Pairs",
+    "pairs_of",
+    "did_overflow",
+    "format_of",
+    "NeighborList",
+]
+
+NeighborList = object  # jax_md.partition.NeighborList; jax-md is imported lazily (its import takes ~15 s)
+
+
+def _jax_md():
+    """Import jax-md on first use, so that ``vsph --help`` and ``vsph list`` stay fast."""
+    from jax_md import partition, space
+
+    return partition, space
+
+FORMATS = ("dense", "sparse")
+
+
+class Space(eqx.Module):
+    """Static description of the simulation box; see the module docstring."""
+
+    lower: tuple[float, ...] = eqx.field(static=True)
+    upper: tuple[float, ...] = eqx.field(static=True)
+    periodic: tuple[bool, ...] = eqx.field(static=True)
+    origin: tuple[float, ...] = eqx.field(static=True)
+    box: tuple[float, ...] = eqx.field(static=True)
+    displacement_fn: Callable = eqx.field(static=True)
+
+    @property
+    def dim(self) -> int:
+        return len(self.lower)
+
+    def displacement(self, a: jax.Array, b: jax.Array) -> jax.Array:
+        """Minimum-image displacement a - b of two (d,) vectors, in their dtype.
+
+        jax-md's ``space.periodic_displacement`` with the box cast to the positions'
+        dtype (the box built by ``space.periodic`` is float64 when x64 is enabled,
+        which would silently promote float32 runs).
+        """
+        _, jmd_space = _jax_md()
+        side = jnp.asarray(self.box, a.dtype)
+        return jmd_space.periodic_displacement(side, jmd_space.pairwise_displacement(a, b))
+
+    def wrap(self, position: jax.Array) -> jax.Array:
+        """Wrap coordinates into [lower, upper) along periodic axes only."""
+        lower = self._row(self.lower, position)
+        length = self._row(np.subtract(self.upper, self.lower), position)
+        periodic = self._row(self.periodic, position, bool)
+        wrapped = lower + jnp.mod(position - lower, length)
+        return jnp.where(periodic, wrapped, position)
+
+    @staticmethod
+    def _row(values, position, dtype=None):
+        """A per-axis constant shaped to broadcast against ``position`` (explicit ranks)."""
+        arr = jnp.asarray(values, position.dtype if dtype is None else dtype)
+        return arr.reshape((1,) * (position.ndim - 1) + arr.shape)
+
+    def shift(self, position: jax.Array, dr: jax.Array) -> jax.Array:
+        """Move particles by ``dr`` and wrap periodic axes (jax-md's shift_fn role)."""
+        return self.wrap(position + dr)
+
+    def internal(self, position: jax.Array) -> jax.Array:
+        """Coordinates in the jax-md box [0, box) used for cell lists."""
+        return jnp.mod(position - self._row(self.origin, position), self._row(self.box, position))
+
+    def inside(self, position: jax.Array, pad: float = 0.0) -> jax.Array:
+        """Boolean per particle: within the domain (bounded axes only), widened by ``pad``."""
+        lower = self._row(self.lower, position) - pad
+        upper = self._row(self.upper, position) + pad
+        periodic = self._row(self.periodic, position, bool)
+        ok = (position >= lower) & (position <= upper)
+        return jnp.all(ok | periodic, axis=-1)
+
+
+def make_space(lower, upper, periodic, margin: float) -> Space:
+    """Build a :class:`Space`.
+
+    Args:
+        lower, upper: domain corners, sequences of length ``dim``; along bounded axes
+            they should enclose the wall particles too (walls live outside the fluid
+            region).
+        periodic: one bool per axis.
+        margin: extra room added on both sides of each bounded axis (at least the
+            neighbour cutoff plus skin, so images never interact; more if particles
+            may fly outside the domain, e.g. splashes).
+    """
+    lower = tuple(float(v) for v in lower)
+    upper = tuple(float(v) for v in upper)
+    periodic = tuple(bool(p) for p in periodic)
+    if not (len(lower) == len(upper) == len(periodic)):
+        raise ValueError(
+            f"space: lower, upper and periodic must have one entry per axis, got "
+            f"lower={lower}, upper={upper}, periodic={periodic}"
+        )
+    for ax, (lo, hi) in enumerate(zip(lower, upper)):
+        if not hi > lo:
+            raise ValueError(f"space: upper[{ax}]={hi} must exceed lower[{ax}]={lo}")
+    origin = tuple(lo if p else lo - margin for lo, p in zip(lower, periodic))
+    box = tuple(
+        (hi - lo) if p else (hi - lo + 2.0 * margin) for lo, hi, p in zip(lower, upper, periodic)
+    )
+    _, jmd_space = _jax_md()
+    displacement_fn, _ = jmd_space.periodic(jnp.asarray(box))
+    return Space(lower, upper, periodic, origin, box, displacement_fn)
+
+
+class Pairs(eqx.Module):
+    """Candidate neighbour pairs (i, j) with a validity mask.
+
+    Dense format: ``j`` has shape (N, K), row ``i`` is implicit; sparse format: ``i``
+    and ``j`` have shape (P,). Only gathers are used for the dense format.
+    """
+
+    j: jax.Array
+    i: jax.Array | None
+    valid: jax.Array
+    n: int = eqx.field(static=True)
+
+    @property
+    def dense(self) -> bool:
+        return self.i is None
+
+    def of_i(self, a: jax.Array) -> jax.Array:
+        """Per-pair values of a per-particle array at the first index."""
+        if self.dense:
+            return jnp.broadcast_to(a[:, None], self.j.shape + a.shape[1:])
+        return a[self.i]
+
+    def of_j(self, a: jax.Array) -> jax.Array:
+        """Per-pair values of a per-particle array at the second index (padding clamped)."""
+        return a[self.j]
+
+    def sum_over_j(self, values: jax.Array) -> jax.Array:
+        """Sum per-pair values onto the first particle of each pair (invalid pairs must be zeroed)."""
+        if self.dense:
+            return jnp.sum(values, axis=1)
+        return jax.ops.segment_sum(values, self.i, num_segments=self.n)
+
+
+def pairs_of(nbrs: NeighborList) -> Pairs:
+    """Candidate pairs of a jax-md neighbour list, padding masked out."""
+    partition, _ = _jax_md()
+    n = nbrs.reference_position.shape[0]
+    if partition.is_sparse(nbrs.format):
+        i, j = nbrs.idx[0], nbrs.idx[1]
+        return Pairs(j=j, i=i, valid=(i < n) & (j < n), n=n)
+    return Pairs(j=nbrs.idx, i=None, valid=nbrs.idx < n, n=n)
+
+
+def format_of(nbrs: NeighborList) -> str:
+    """``"dense"`` or ``"sparse"``: the format of an allocated list."""
+    partition, _ = _jax_md()
+    return "sparse" if partition.is_sparse(nbrs.format) else "dense"
+
+
+def did_overflow(nbrs: NeighborList) -> jax.Array:
+    """True when the list (or its cell list) ran out of capacity; never ignore this."""
+    return nbrs.did_buffer_overflow
+
+
+class NeighborSearch(eqx.Module):
+    """A neighbour-list factory bound to a :class:`Space` (see :func:`neighbor_search`)."""
+
+    space: Space = eqx.field(static=True)
+    cutoff: float = eqx.field(static=True)
+    skin: float = eqx.field(static=True)
+    format: str = eqx.field(static=True)
+    capacity_multiplier: float = eqx.field(static=True)
+    _fns: object = eqx.field(static=True)
+
+    def allocate(self, position: jax.Array, extra_capacity: int = 0) -> NeighborList:
+        """Build a list with fresh capacity (not jittable)."""
+        internal = self.space.internal(position)
+        with jax.numpy_rank_promotion("allow"):  # jax-md relies on implicit rank promotion
+            return self._fns.allocate(internal, extra_capacity=extra_capacity)
+
+    def update(self, position: jax.Array, nbrs: NeighborList) -> NeighborList:
+        """Refresh the list (jittable); rebuilds only when a particle moved > skin/2."""
+        internal = self.space.internal(position)
+        with jax.numpy_rank_promotion("allow"):
+            return self._fns.update(internal, nbrs)
+
+
+def neighbor_search(
+    space: Space,
+    cutoff: float,
+    skin: float,
+    format: str = "dense",
+    capacity_multiplier: float = 1.25,
+) -> NeighborSearch:
+    """Neighbour lists holding all pairs within ``cutoff + skin``.
+
+    Args:
+        space: the box.
+        cutoff: kernel support radius (2h).
+        skin: extra radius; the list is rebuilt only when some particle has moved more
+            than ``skin / 2`` since the last build.
+        format: ``"dense"`` (N x K index matrix, reductions are gathers and row sums) or
+            ``"sparse"`` (pair list, reductions are ``segment_sum`` scatters). Dense is
+            the default; see ``examples/bench_explicit.py`` and README.md for the measurement.
+        capacity_multiplier: head room allocated beyond the current occupancy.
+    """
+    if format not in FORMATS:
+        raise ValueError(f"neighbor format must be one of {FORMATS}, got format={format!r}")
+    if not cutoff > 0:
+        raise ValueError(f"neighbor cutoff must be positive, got cutoff={cutoff!r}")
+    if not skin >= 0:
+        raise ValueError(f"neighbor skin must be non-negative, got skin={skin!r}")
+    partition, _ = _jax_md()
+    box = np.asarray(space.box)
+    r = cutoff + skin
+    # jax-md's cell list needs at least three cells per side.
+    disable_cell_list = bool(np.any(box < 3.0 * r))
+    fmt = partition.NeighborListFormat.Dense if format == "dense" else partition.NeighborListFormat.Sparse
+    fns = partition.neighbor_list(
+        space.displacement_fn,
+        jnp.asarray(box),
+        r_cutoff=cutoff,
+        dr_threshold=skin,
+        capacity_multiplier=capacity_multiplier,
+        disable_cell_list=disable_cell_list,
+        format=fmt,
+    )
+    return NeighborSearch(space, float(cutoff), float(skin), format, float(capacity_multiplier), fns)

@@ -1,0 +1,501 @@
+r"""Scenes: declarative run configurations and the builders of their initial state.
+
+Contract: a :class:`Scene` is a frozen dataclass (config at the edge; the library
+below never reads it). It declares the dimension, the fluid domain (the interior of
+the walls; the last axis is vertical), which axes are periodic, the particle
+spacing ``dx``, ``h/dx``, the rest density, the physics terms (gravity, viscosity,
+artificial viscosity, wall slip, lid velocity) and the end time. :func:`build`
+turns it into a :class:`Setup`: the :class:`~vsph_jax.lagrangian.System` pytree,
+the initial :class:`~vsph_jax.particles.State`, the space and the time-step limits.
+
+A scene models only what it uses: a periodic box has no walls, a tank has no lid,
+a viscous term is present only when its coefficient is non-zero.
+
+User scenes: from Python, build a :class:`Scene` (or ``dataclasses.replace`` a
+preset) and call :func:`build`, or give explicit particles to
+:func:`build_from_particles`; from a TOML file, :func:`load_toml` (format in
+README.md).
+"""
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+import tomllib
+from dataclasses import dataclass, field
+
+import jax.numpy as jnp
+import numpy as np
+
+from . import boundaries
+from .diagnostics import time_step_limits
+from .kernels import CubicSpline, Kernel, WendlandC2
+from .lagrangian import ArtificialViscosity, Model, MorrisViscosity, QuadraticEnergy, System, TaitEnergy
+from .neighbors import make_space
+from .particles import FLUID, WALL, Particles, State
+
+__all__ = ["Scene", "Setup", "SceneError", "PRESETS", "preset", "build", "build_from_particles", "load_toml", "apply_overrides"]
+
+KERNELS = {"cubic_spline": CubicSpline, "wendland_c2": WendlandC2}
+EOS = ("tait", "quadratic")
+WALLS = ("none", "box", "open_top")
+VELOCITY_FIELDS = ("zero", "taylor_green")
+
+
+class SceneError(ValueError):
+    """Invalid scene input; the message names the field, the value and what is allowed."""
+
+
+@dataclass(frozen=True)
+class Scene:
+    name: str
+    dim: int
+    lower: tuple
+    upper: tuple
+    periodic: tuple
+    dx: float
+    t_end: float
+    fluid_blocks: tuple = ()
+    description: str = ""
+    walls: str = "open_top"
+    h_factor: float = 1.3
+    rest_density: float = 1000.0
+    gravity: tuple | None = None
+    viscosity: float = 0.0
+    artificial_viscosity: float = 0.0
+    no_slip: bool = True
+    lid_velocity: tuple | None = None
+    reference_speed: float = 1.0
+    sound_speed_factor: float = 10.0
+    kernel: str = "cubic_spline"
+    equation_of_state: str = "tait"
+    allow_tension: bool = False
+    initial_velocity: str = "zero"
+    hydrostatic_start: bool = False
+    cfl: float = 0.25
+    dt: float | None = None
+    frame_interval: float | None = None
+    headroom: float = 0.0
+
+    def __post_init__(self):
+        _validate(self)
+
+    @property
+    def h(self) -> float:
+        return self.h_factor * self.dx
+
+
+def _fail(scene_name, field_name, value, allowed):
+    raise SceneError(f"scene {scene_name!r}: {field_name}={value!r} is invalid; {allowed}")
+
+
+def _finite_number(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def _validate(s: Scene):
+    n = s.name
+    if s.dim not in (2, 3):
+        _fail(n, "dim", s.dim, "allowed: 2 or 3")
+    for fname in ("lower", "upper", "periodic"):
+        v = getattr(s, fname)
+        if not isinstance(v, tuple) or len(v) != s.dim:
+            _fail(n, fname, v, f"expected a sequence of {s.dim} entries (one per axis)")
+    for fname in ("lower", "upper"):
+        if not all(_finite_number(x) for x in getattr(s, fname)):
+            _fail(n, fname, getattr(s, fname), "expected finite numbers")
+    if not all(hi > lo for lo, hi in zip(s.lower, s.upper)):
+        _fail(n, "upper", s.upper, f"each entry must exceed lower={s.lower}")
+    positive = ["dx", "t_end", "h_factor", "rest_density", "reference_speed", "sound_speed_factor", "cfl"]
+    for fname in positive:
+        v = getattr(s, fname)
+        if not _finite_number(v) or not v > 0:
+            _fail(n, fname, v, "expected a finite number > 0")
+    for fname in ("viscosity", "artificial_viscosity", "headroom"):
+        v = getattr(s, fname)
+        if not _finite_number(v) or v < 0:
+            _fail(n, fname, v, "expected a finite number >= 0")
+    for fname in ("dt", "frame_interval"):
+        v = getattr(s, fname)
+        if v is not None and (not _finite_number(v) or not v > 0):
+            _fail(n, fname, v, "expected a finite number > 0 (or unset)")
+    if not 1.0 <= s.h_factor <= 2.0:
+        _fail(n, "h_factor", s.h_factor, "the kernels support h/dx in [1.0, 2.0]")
+    if s.kernel not in KERNELS:
+        _fail(n, "kernel", s.kernel, f"allowed: {sorted(KERNELS)}")
+    if s.equation_of_state not in EOS:
+        _fail(n, "equation_of_state", s.equation_of_state, f"allowed: {EOS}")
+    if s.walls not in WALLS:
+        _fail(n, "walls", s.walls, f"allowed: {WALLS}")
+    if s.initial_velocity not in VELOCITY_FIELDS:
+        _fail(n, "initial_velocity", s.initial_velocity, f"allowed: {VELOCITY_FIELDS}")
+    for fname in ("gravity", "lid_velocity"):
+        v = getattr(s, fname)
+        if v is not None and (not isinstance(v, tuple) or len(v) != s.dim or not all(_finite_number(x) for x in v)):
+            _fail(n, fname, v, f"expected {s.dim} finite numbers (or unset)")
+    for k, block in enumerate(s.fluid_blocks):
+        try:
+            lo, hi = block
+            ok = len(lo) == len(hi) == s.dim and all(_finite_number(x) for x in (*lo, *hi))
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:
+            _fail(n, f"fluid_blocks[{k}]", block, f"expected [[lower...], [upper...]] with {s.dim} numbers each")
+        if not all(s.lower[a] - 1e-12 <= lo[a] < hi[a] <= s.upper[a] + 1e-12 for a in range(s.dim)):
+            _fail(n, f"fluid_blocks[{k}]", block, f"must lie inside the domain lower={s.lower}, upper={s.upper}")
+    if s.walls == "none" and not all(s.periodic):
+        _fail(n, "walls", s.walls, "a domain with a bounded axis needs walls ('box' or 'open_top')")
+
+
+# ----------------------------------------------------------------------- presets
+def _dam_break(a=1.0, dx=None, name="dam_break", length=5.0, height=3.0, width=None, depth=None, dim=2,
+               description=""):
+    width = a if width is None else width
+    column_h = 2.0 * a if depth is None else depth
+    dx = a / 25 if dx is None else dx
+    g = 9.81
+    if dim == 2:
+        lower, upper = (0.0, 0.0), (length * a if width == a else length, height)
+        block = ((0.0, 0.0), (width, column_h))
+        gravity = (0.0, -g)
+    else:
+        lower, upper = (0.0, 0.0, 0.0), (length * a, 0.5 * a, height * a)
+        block = ((0.0, 0.0, 0.0), (width, 0.5 * a, column_h))
+        gravity = (0.0, 0.0, -g)
+    return Scene(
+        name=name, dim=dim, lower=lower, upper=upper, periodic=(False,) * dim, dx=dx, t_end=1.0,
+        fluid_blocks=(block,), description=description, walls="open_top", gravity=gravity,
+        artificial_viscosity=0.1, no_slip=False, reference_speed=math.sqrt(2 * g * column_h),
+        headroom=upper[-1], frame_interval=0.05, hydrostatic_start=True,
+    )
+
+
+def _presets() -> dict:
+    g = 9.81
+    scenes = [
+        Scene(
+            name="hydrostatic", dim=2, lower=(0.0, 0.0), upper=(1.0, 1.2), periodic=(False, False), dx=0.05,
+            t_end=2.0, fluid_blocks=(((0.0, 0.0), (1.0, 1.0)),), walls="open_top", gravity=(0.0, -g),
+            viscosity=0.05, artificial_viscosity=0.2, reference_speed=math.sqrt(g * 1.0), headroom=1.2,
+            hydrostatic_start=True,
+            description="water at rest in a 1 m tank, depth H = 1 m: p = rho g (H - y)",
+        ),
+        _dam_break(description="2D dam break, column a x 2a at the left wall of a 5a tank (Martin & Moyce), a = 1 m"),
+        dataclasses.replace(
+            _dam_break(a=1.0, dx=0.02, name="dam_break_splishsplash", length=5.0, height=3.0, width=0.98, depth=1.98),
+            description="2D dam break at SPlisHSPlasH's geometry: 0.98 x 1.98 m column, 5 x 3 m box, 4,851 particles",
+        ),
+        _dam_break(dim=3, dx=0.1, name="dam_break_3d",
+                   description="3D dam break, column a x a/2 x 2a in a 5a x a/2 tank, a = 1 m"),
+        Scene(
+            name="taylor_green", dim=2, lower=(0.0, 0.0), upper=(1.0, 1.0), periodic=(True, True), dx=1.0 / 50,
+            t_end=2.0, fluid_blocks=(((0.0, 0.0), (1.0, 1.0)),), walls="none", viscosity=0.01,
+            reference_speed=1.0, allow_tension=True, initial_velocity="taylor_green", frame_interval=0.1,
+            description="Taylor-Green vortex, periodic unit box, U = 1, Re = 100",
+        ),
+        Scene(
+            name="poiseuille", dim=2, lower=(0.0, 0.0), upper=(0.5e-3, 1e-3), periodic=(True, False), dx=5e-5,
+            t_end=1.0, fluid_blocks=(((0.0, 0.0), (0.5e-3, 1e-3)),), walls="box", gravity=(2e-4, 0.0),
+            viscosity=1e-6, reference_speed=2.5e-5, allow_tension=True, frame_interval=0.05,
+            description="Poiseuille start-up between plates 1 mm apart, body force 2e-4 m/s^2 (Morris et al. 1997)",
+        ),
+        Scene(
+            name="cavity_re100", dim=2, lower=(0.0, 0.0), upper=(1.0, 1.0), periodic=(False, False), dx=1.0 / 50,
+            t_end=10.0, fluid_blocks=(((0.0, 0.0), (1.0, 1.0)),), walls="box", viscosity=0.01,
+            lid_velocity=(1.0, 0.0), reference_speed=1.0, allow_tension=True, frame_interval=0.5,
+            description="lid-driven cavity, unit box, lid speed 1, Re = 100",
+        ),
+        Scene(
+            name="cavity_re1000", dim=2, lower=(0.0, 0.0), upper=(1.0, 1.0), periodic=(False, False), dx=1.0 / 50,
+            t_end=30.0, fluid_blocks=(((0.0, 0.0), (1.0, 1.0)),), walls="box", viscosity=0.001,
+            lid_velocity=(1.0, 0.0), reference_speed=1.0, allow_tension=True, frame_interval=1.0,
+            description="lid-driven cavity, unit box, lid speed 1, Re = 1000",
+        ),
+    ]
+    return {s.name: s for s in scenes}
+
+
+PRESETS = _presets()
+
+
+def preset(name: str) -> Scene:
+    """A preset scene by name; an unknown name suggests the nearest."""
+    if name not in PRESETS:
+        near = difflib.get_close_matches(name, PRESETS, n=1)
+        hint = f" (did you mean {near[0]!r}?)" if near else ""
+        raise SceneError(f"unknown scene {name!r}{hint}; known scenes: {', '.join(PRESETS)}")
+    return PRESETS[name]
+
+
+# -------------------------------------------------------------------- overrides
+def _coerce(scene: Scene, key: str, value):
+    fields = {f.name: f for f in dataclasses.fields(Scene)}
+    if key not in fields:
+        near = difflib.get_close_matches(key, fields, n=1)
+        hint = f" (did you mean {near[0]!r}?)" if near else ""
+        raise SceneError(f"unknown scene key {key!r}{hint}; keys: {', '.join(fields)}")
+    current = getattr(scene, key)
+    if isinstance(value, str) and not isinstance(current, str):
+        text = value.strip()
+        if text.lower() in ("none", "null", ""):
+            return None
+        if text.lower() in ("true", "false"):
+            value = text.lower() == "true"
+        else:
+            try:
+                value = tomllib.loads(f"v = {text}")["v"]
+            except tomllib.TOMLDecodeError:
+                raise SceneError(f"scene key {key}={value!r}: cannot parse the value") from None
+    if isinstance(value, list):
+        value = _tuplify(value)
+    expected = type(current) if current is not None else None
+    if key in ("dx", "t_end", "h_factor", "rest_density", "viscosity", "artificial_viscosity",
+               "reference_speed", "sound_speed_factor", "cfl", "dt", "frame_interval", "headroom"):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise SceneError(f"scene key {key}={value!r} has the wrong type; expected a number")
+        return float(value)
+    if key == "dim":
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise SceneError(f"scene key dim={value!r} has the wrong type; expected an integer 2 or 3")
+    if key in ("no_slip", "allow_tension", "hydrostatic_start") and not isinstance(value, bool):
+        raise SceneError(f"scene key {key}={value!r} has the wrong type; expected true or false")
+    if expected is str and not isinstance(value, str):
+        raise SceneError(f"scene key {key}={value!r} has the wrong type; expected a string")
+    return value
+
+
+def _tuplify(v):
+    if isinstance(v, (list, tuple)):
+        return tuple(_tuplify(x) for x in v)
+    return float(v) if isinstance(v, int) and not isinstance(v, bool) else v
+
+
+def apply_overrides(scene: Scene, overrides: dict) -> Scene:
+    """``dataclasses.replace`` with type checks; values may be strings (``--set``)."""
+    changes = {k: _coerce(scene, k, v) for k, v in overrides.items()}
+    if "periodic" in changes and changes["periodic"] is not None:
+        changes["periodic"] = tuple(bool(x) for x in changes["periodic"])
+    return dataclasses.replace(scene, **changes)
+
+
+def load_toml(path) -> Scene:
+    """Read a scene from a TOML file: a ``[scene]`` table, optionally ``base = "preset"``."""
+    try:
+        with open(path, "rb") as fh:
+            data = tomllib.load(fh)
+    except FileNotFoundError:
+        raise SceneError(f"scene file {str(path)!r} does not exist") from None
+    except tomllib.TOMLDecodeError as err:
+        raise SceneError(f"scene file {str(path)!r} is not valid TOML: {err}") from None
+    if "scene" not in data or not isinstance(data["scene"], dict):
+        raise SceneError(f"scene file {str(path)!r}: expected a [scene] table")
+    table = dict(data["scene"])
+    base = table.pop("base", None)
+    if base is not None:
+        return apply_overrides(preset(base), table)
+    fields = {f.name for f in dataclasses.fields(Scene)}
+    for key in table:
+        if key not in fields:
+            near = difflib.get_close_matches(key, fields, n=1)
+            hint = f" (did you mean {near[0]!r}?)" if near else ""
+            raise SceneError(f"scene file {str(path)!r}: unknown key {key!r}{hint}")
+    required = ["name", "dim", "lower", "upper", "periodic", "dx", "t_end"]
+    for key in required:
+        if key not in table:
+            raise SceneError(f"scene file {str(path)!r}: missing required key {key!r}")
+    values = {k: _tuplify(v) if isinstance(v, list) else v for k, v in table.items()}
+    values["periodic"] = tuple(bool(x) for x in values["periodic"])
+    for key in ("dx", "t_end"):
+        if isinstance(values[key], int) and not isinstance(values[key], bool):
+            values[key] = float(values[key])
+    return Scene(**values)
+
+
+# ----------------------------------------------------------------------- building
+@dataclass(frozen=True)
+class Setup:
+    """A built scene: the system pytree, the initial state and run settings."""
+
+    scene: Scene
+    system: System
+    state: State
+    cutoff: float
+    skin: float
+    dt: float
+    dt_limits: dict
+    n_fluid: int
+    n_wall: int
+    extras: dict = field(default_factory=dict)
+
+
+def make_kernel(scene: Scene) -> Kernel:
+    return KERNELS[scene.kernel](dim=scene.dim)
+
+
+def _velocity_field(scene: Scene, x: np.ndarray) -> np.ndarray:
+    if scene.initial_velocity == "taylor_green":
+        length = scene.upper[0] - scene.lower[0]
+        k = 2 * math.pi / length
+        u = scene.reference_speed
+        vx = -u * np.cos(k * x[:, 0]) * np.sin(k * x[:, 1])
+        vy = u * np.sin(k * x[:, 0]) * np.cos(k * x[:, 1])
+        return np.stack([vx, vy], axis=-1)
+    return np.zeros_like(x)
+
+
+def _hydrostatic_compression(scene: Scene, pos: np.ndarray, top: float) -> np.ndarray:
+    r"""Move lattice particles down so that their density matches hydrostatic pressure.
+
+    With :math:`P(z) = \rho_0 g (H - z)` the equation of state gives
+    :math:`\rho(z)`; a particle at lattice height z moves to
+    :math:`z' = z_0 + \int_{z_0}^{z} \rho_0/\rho\,ds`, so the summation density of
+    the compressed column is the hydrostatic one and the run starts near equilibrium.
+    """
+    if scene.gravity is None:
+        return pos
+    g = abs(scene.gravity[-1])
+    c = scene.sound_speed_factor * scene.reference_speed
+    rho0 = scene.rest_density
+    bottom = scene.lower[-1]
+    s = np.linspace(bottom, top, 2001)
+    p = rho0 * g * (top - s)
+    if scene.equation_of_state == "tait":
+        stiffness = rho0 * c * c / 7.0
+        ratio = (1.0 + p / stiffness) ** (-1.0 / 7.0)
+    else:
+        ratio = 1.0 - p / (rho0 * c * c)
+    cum = np.concatenate([[0.0], np.cumsum(0.5 * (ratio[1:] + ratio[:-1]) * np.diff(s))])
+    out = pos.copy()
+    out[:, -1] = bottom + np.interp(pos[:, -1], s, cum)
+    return out
+
+
+def fluid_lattice(scene: Scene) -> np.ndarray:
+    blocks = []
+    for lo, hi in scene.fluid_blocks:
+        pts = boundaries.lattice(lo, hi, scene.dx)
+        if scene.hydrostatic_start:
+            pts = _hydrostatic_compression(scene, pts, hi[-1])
+        blocks.append(pts)
+    if not blocks:
+        return np.zeros((0, scene.dim))
+    pos = np.concatenate(blocks)
+    # blocks may overlap: keep one particle per lattice site
+    keys = np.round(pos / scene.dx * 4).astype(np.int64)
+    _, first = np.unique(keys, axis=0, return_index=True)
+    return pos[np.sort(first)]
+
+
+def _wall_particles(scene: Scene, kernel: Kernel):
+    if scene.walls == "none":
+        return np.zeros((0, scene.dim)), np.zeros((0, scene.dim))
+    layers = boundaries.wall_layers(kernel, scene.h, scene.dx)
+    pos = boundaries.box_walls(scene.lower, scene.upper, scene.dx, layers, np.asarray(scene.periodic),
+                               open_top=scene.walls == "open_top")
+    vel = np.zeros_like(pos)
+    if scene.lid_velocity is not None:
+        lid = pos[:, -1] > scene.upper[-1]
+        vel[lid] = np.asarray(scene.lid_velocity)
+    return pos, vel
+
+
+def build(scene: Scene, dtype=jnp.float32) -> Setup:
+    """Build a preset or user scene: fluid from ``fluid_blocks``, walls from ``walls``."""
+    kernel = make_kernel(scene)
+    fluid = fluid_lattice(scene)
+    if fluid.shape[0] == 0:
+        _fail(scene.name, "fluid_blocks", scene.fluid_blocks, "the scene has no fluid particles")
+    wall_pos, wall_vel = _wall_particles(scene, kernel)
+    return build_from_particles(scene, fluid, _velocity_field(scene, fluid), wall_pos, wall_vel, dtype=dtype)
+
+
+def build_from_particles(scene: Scene, fluid_position, fluid_velocity, wall_position=None, wall_velocity=None,
+                         dtype=jnp.float32) -> Setup:
+    """Build a scene from explicit particles (the Python API for user-defined scenes).
+
+    Args:
+        scene: settings (domain, dx, physics terms); ``fluid_blocks`` and ``walls`` are
+            not used to place particles here.
+        fluid_position, fluid_velocity: arrays (Nf, d).
+        wall_position, wall_velocity: arrays (Nw, d) of boundary particles (optional).
+    """
+    d = scene.dim
+    fluid_position = np.asarray(fluid_position, np.float64).reshape(-1, d)
+    fluid_velocity = np.asarray(fluid_velocity, np.float64).reshape(-1, d)
+    if wall_position is None:
+        wall_position = np.zeros((0, d))
+    wall_position = np.asarray(wall_position, np.float64).reshape(-1, d)
+    wall_velocity = np.zeros_like(wall_position) if wall_velocity is None else np.asarray(wall_velocity, np.float64).reshape(-1, d)
+    if fluid_position.shape[0] == 0:
+        _fail(scene.name, "fluid", 0, "the scene has no fluid particles")
+    if fluid_velocity.shape != fluid_position.shape:
+        _fail(scene.name, "fluid_velocity", fluid_velocity.shape, f"expected shape {fluid_position.shape}")
+    if wall_velocity.shape != wall_position.shape:
+        _fail(scene.name, "wall_velocity", wall_velocity.shape, f"expected shape {wall_position.shape}")
+    for label, arr in (("fluid_position", fluid_position), ("fluid_velocity", fluid_velocity),
+                       ("wall_position", wall_position), ("wall_velocity", wall_velocity)):
+        if not np.all(np.isfinite(arr)):
+            bad = int(np.argwhere(~np.isfinite(arr))[0, 0])
+            _fail(scene.name, f"{label}[{bad}]", arr[bad].tolist(), "expected finite numbers")
+
+    kernel = make_kernel(scene)
+    h = scene.h
+    lower, upper = np.asarray(scene.lower), np.asarray(scene.upper)
+    periodic = np.asarray(scene.periodic)
+    eps = 1e-9 * scene.dx
+    outside = np.any(((fluid_position < lower - eps) | (fluid_position > upper + eps)) & ~periodic, axis=-1)
+    if np.any(outside):
+        bad = int(np.argmax(outside))
+        _fail(scene.name, f"fluid particle {bad} position", fluid_position[bad].tolist(),
+              f"must lie inside the domain lower={scene.lower}, upper={scene.upper}")
+    layers = boundaries.wall_layers(kernel, h, scene.dx)
+    thick = layers * scene.dx
+    lo_sp = np.where(periodic, lower, lower - thick)
+    hi_sp = np.where(periodic, upper, upper + thick)
+    if scene.walls == "open_top" or scene.headroom > 0:
+        hi_sp = hi_sp.copy()
+        hi_sp[-1] = upper[-1] + max(scene.headroom, thick)
+    skin = 0.3 * h
+    cutoff = kernel.support * h
+    space = make_space(lo_sp, hi_sp, periodic, margin=cutoff + skin + scene.dx)
+
+    mass = boundaries.lattice_mass(kernel, h, scene.dx, scene.rest_density)
+    offset_w = np.zeros((wall_position.shape[0],))
+    if wall_position.shape[0]:
+        fill = boundaries.lattice(lower, upper, scene.dx)
+        offset_w = boundaries.wall_density_offset(space, kernel, h, scene.rest_density, mass, wall_position, fill)
+
+    n_f, n_w = fluid_position.shape[0], wall_position.shape[0]
+    position = np.concatenate([fluid_position, wall_position])
+    velocity = np.concatenate([fluid_velocity, wall_velocity])
+    kind = np.concatenate([np.full(n_f, FLUID), np.full(n_w, WALL)]).astype(np.int32)
+    offset = np.concatenate([np.zeros(n_f), offset_w])
+
+    c = scene.sound_speed_factor * scene.reference_speed
+    volumetric = None
+    if scene.equation_of_state == "tait":
+        volumetric = TaitEnergy.from_sound_speed(jnp.asarray(c, dtype), jnp.asarray(scene.rest_density, dtype),
+                                                 gamma=7.0, allow_tension=scene.allow_tension)
+    else:
+        volumetric = QuadraticEnergy(allow_tension=scene.allow_tension,
+                                     bulk_modulus=jnp.asarray(scene.rest_density * c * c, dtype))
+    dissipation = []
+    if scene.viscosity > 0:
+        dissipation.append(MorrisViscosity(viscosity=jnp.asarray(scene.viscosity, dtype), no_slip=scene.no_slip))
+    if scene.artificial_viscosity > 0:
+        dissipation.append(ArtificialViscosity(alpha=jnp.asarray(scene.artificial_viscosity, dtype),
+                                               sound_speed=jnp.asarray(c, dtype)))
+    gravity = None if scene.gravity is None else jnp.asarray(scene.gravity, dtype)
+    model = Model(kernel=kernel, h=jnp.asarray(h, dtype), rest_density=jnp.asarray(scene.rest_density, dtype),
+                  volumetric=volumetric, gravity=gravity, dissipation=tuple(dissipation))
+    particles = Particles(mass=jnp.full((n_f + n_w,), mass, dtype), kind=jnp.asarray(kind),
+                          density_offset=jnp.asarray(offset, dtype))
+    system = System(particles=particles, model=model, space=space)
+    state = State.create(jnp.asarray(position, dtype), jnp.asarray(velocity, dtype))
+
+    g_mag = 0.0 if scene.gravity is None else float(np.linalg.norm(scene.gravity))
+    limits = time_step_limits(h, scene.reference_speed, sound_speed=c, viscosity=scene.viscosity,
+                              gravity=g_mag, cfl=scene.cfl)
+    dt = scene.dt if scene.dt is not None else min(v for k, v in limits.items() if v is not None and k != "advective")
+    return Setup(scene=scene, system=system, state=state, cutoff=cutoff, skin=skin, dt=float(dt),
+                 dt_limits=limits, n_fluid=n_f, n_wall=n_w)
