@@ -53,5 +53,15 @@ def test_run_bad_input_one_line_error(tmp_path):
     assert r.returncode == 2
     assert "viscosty" in r.stderr and "viscosity" in r.stderr and "Traceback" not in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
-    r = _vsph("run", "dam_break", "--method", "isph", "--out", str(tmp_path))
-    assert r.returncode == 2 and "not available yet" in r.stderr
+    r = _vsph("run", "dam_break", "--dx", "-1", "--out", str(tmp_path))
+    assert r.returncode == 2 and "dx=-1.0" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_run_projection(tmp_path):
+    out = tmp_path / "isph"
+    r = _vsph("run", "hydrostatic", "--method", "isph", "--dx", "0.1", "--t-end", "0.1", "--out", str(out),
+              "--no-progress", "--no-vtk")
+    assert r.returncode == 0, r.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["method"] == "isph" and summary["status"] == "ok"
+    assert summary["diagnostics"]["solver_residual_max"] < 1e-3

@@ -36,7 +36,7 @@ from .density import summation_density
 from .kernels import Kernel
 from .neighbors import Space, neighbor_search, pairs_of
 
-__all__ = ["lattice", "wall_layers", "lattice_mass", "box_walls", "wall_density_offset"]
+__all__ = ["lattice", "wall_layers", "lattice_mass", "box_walls", "wall_density_offset", "wall_representatives"]
 
 
 def lattice(lower, upper, dx) -> np.ndarray:
@@ -93,3 +93,33 @@ def wall_density_offset(space: Space, kernel: Kernel, h, rest_density, mass, wal
     nbrs = search.allocate(pos)
     rho = summation_density(pos, m, pairs_of(nbrs), space, kernel, jnp.asarray(h, pos.dtype))
     return np.asarray(rest_density - rho[: wall_positions.shape[0]])
+
+
+def wall_representatives(wall_positions, lower, upper, periodic, dx) -> np.ndarray:
+    r"""For each box-wall particle, the index (into ``wall_positions``) of the wall particle of
+    the first layer (next to the fluid) on the same wall normal.
+
+    In the projection, a wall column shares one pressure unknown. With one unknown per wall
+    particle the pressure system has a null space (pressure patterns of the inner layers that
+    exert no force on any fluid particle) and CG stalls; the Galerkin reduction
+    :math:`A' = S^T A S`, S copying the representative's pressure to its column, keeps the
+    operator symmetric and removes it. Corner blocks (outside the fluid box along two or more
+    axes) join the column of the nearest first-layer particle of the wall along the last
+    (vertical) of those axes: a corner column of its own couples to almost no fluid and gives a
+    near-singular mode. A particle whose target is not a wall particle represents itself.
+    """
+    pos = np.asarray(wall_positions, float)
+    lower, upper = np.asarray(lower, float), np.asarray(upper, float)
+    periodic = np.asarray(periodic, bool)
+    inner_lo, inner_hi = lower + 0.5 * dx, upper - 0.5 * dx
+    target = np.where(periodic, pos, np.clip(pos, inner_lo, inner_hi))  # nearest interior lattice site
+    outside = ((pos < lower) | (pos > upper)) & ~periodic
+    last_out = np.where(outside.any(axis=1), outside.shape[1] - 1 - np.argmax(outside[:, ::-1], axis=1), -1)
+    for ax in range(pos.shape[1]):
+        sel = last_out == ax
+        target[sel, ax] = np.where(pos[sel, ax] < lower[ax], lower[ax] - 0.5 * dx, upper[ax] + 0.5 * dx)
+    keys = {tuple(k): i for i, k in enumerate(np.round(pos / dx * 2).astype(np.int64).tolist())}
+    rep = np.arange(pos.shape[0])
+    for i, k in enumerate(np.round(target / dx * 2).astype(np.int64).tolist()):
+        rep[i] = keys.get(tuple(k), i)
+    return rep

@@ -84,8 +84,6 @@ def _run(args) -> int:
     import os
     from pathlib import Path
 
-    if args.method == "isph":
-        raise NotImplementedError("--method isph: the projection method is not available yet")
     overrides = _parse_sets(args.set)
     if args.dx is not None:
         overrides["dx"] = args.dx
@@ -116,7 +114,7 @@ def _run(args) -> int:
     from .scenes import build
 
     dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
-    setup = build(scene, dtype=dtype)
+    setup = build(scene, dtype=dtype, method=args.method)
     print(f"vsph: {scene.name}: {setup.n_fluid} fluid + {setup.n_wall} wall particles, "
           f"method {args.method}, dt <= {setup.dt:.3g} s, to t = {scene.t_end} s -> {out}", file=sys.stderr)
     last = {}

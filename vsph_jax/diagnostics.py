@@ -41,9 +41,16 @@ class StepStats(eqx.Module):
     nonfinite: jax.Array
     escaped: jax.Array
     overflow: jax.Array
+    volume: jax.Array
+    solver_residual: jax.Array
+    solver_failed: jax.Array
+    free_surface: jax.Array
 
 
-def step_stats(state: State, rho, system: System, energy, overflow) -> StepStats:
+def step_stats(state: State, rho, system: System, energy, overflow, solver_residual=None, solver_failed=None,
+               free_surface=None) -> StepStats:
+    """Per-step scalars. ``volume`` is the fluid volume sum m/rho at x_n; the solver fields
+    are NaN / False for the explicit scheme."""
     fluid = system.particles.fluid
     speed = jnp.sqrt(jnp.sum(state.velocity**2, axis=-1))
     rho0 = system.model.rest_density
@@ -58,6 +65,10 @@ def step_stats(state: State, rho, system: System, energy, overflow) -> StepStats
         nonfinite=~finite,
         escaped=~jnp.all(inside),
         overflow=jnp.asarray(overflow),
+        volume=jnp.sum(jnp.where(fluid, system.particles.mass / rho, 0.0)),
+        solver_residual=jnp.asarray(jnp.nan if solver_residual is None else solver_residual, rho.dtype),
+        solver_failed=jnp.asarray(False if solver_failed is None else solver_failed),
+        free_surface=jnp.asarray(0 if free_surface is None else free_surface, jnp.int32),
     )
 
 
@@ -70,6 +81,9 @@ def reduce_stats(stats: StepStats) -> dict:
         "nonfinite": bool(jnp.any(stats.nonfinite)),
         "escaped": bool(jnp.any(stats.escaped)),
         "overflow": bool(jnp.any(stats.overflow)),
+        "volume_last": float(stats.volume[-1]),
+        "solver_residual_max": float(jnp.max(stats.solver_residual)),
+        "solver_failed": bool(jnp.any(stats.solver_failed)),
     }
 
 

@@ -69,11 +69,14 @@ def plan_steps(t_end: float, dt_max: float, frame_interval: float | None, max_ch
     return dt, chunk, chunks_per_frame, n_frames
 
 
-def make_step(method: str, search: NeighborSearch):
+def make_step(method: str, search: NeighborSearch, projection_options: dict | None = None):
+    """(pressure initialiser or None, step function) for a method."""
     if method == "wcsph":
-        return central_difference(search)[1]
+        return None, central_difference(search)[1]
     if method == "isph":
-        raise NotImplementedError("--method isph (the projection) is not available yet (issue: fractional step)")
+        from .projection import fractional_step
+
+        return fractional_step(search, **(projection_options or {}))
     raise ValueError(f"method={method!r} is not known; allowed: {METHODS}")
 
 
@@ -105,7 +108,7 @@ def _first_bad(state: State, system: System):
 def frame_data(state: State, nbrs, system: System, method: str) -> dict:
     """Host arrays for one output frame; density is evaluated at the frame's positions."""
     rho = _frame_density(state.position, nbrs, system)
-    p = pressure(rho, system) if method == "wcsph" else state.pressure
+    p = pressure(rho, system) if method == "wcsph" else state.pressure  # projection: P at t_n
     return {
         "position": np.asarray(state.position),
         "velocity": np.asarray(state.velocity),
@@ -133,6 +136,7 @@ def simulate(
     max_chunk: int = 400,
     state: State | None = None,
     system: System | None = None,
+    projection_options: dict | None = None,
 ) -> RunResult:
     """Run a built scene to ``t_end``.
 
@@ -146,6 +150,8 @@ def simulate(
         on_frame: ``callback(index, frame_dict)`` at t = 0 and every frame interval.
         progress: show a progress bar (simulated time, steps/s, max |v|).
         state, system: start from these instead of the setup's.
+        projection_options: keyword arguments of :func:`vsph_jax.projection.fractional_step`
+            (solver, constraint, free_surface_threshold) for ``method="isph"``.
     """
     scene = setup.scene
     t_end = scene.t_end if t_end is None else float(t_end)
@@ -155,7 +161,10 @@ def simulate(
     if nbrs is not None:
         neighbor_format = format_of(nbrs)
     search = neighbor_search(system.space, setup.cutoff, setup.skin, format=neighbor_format)
-    step_fn = make_step(method, search)
+    if method == "isph" and type(system.model.volumetric).__name__ not in ("NoneType", "QuadraticEnergy"):
+        raise ValueError("method='isph' needs the projection's model: build the scene with scenes.build(scene, "
+                         "method='isph')")
+    pressure_init, step_fn = make_step(method, search, projection_options)
     dt, chunk, chunks_per_frame, n_frames = plan_steps(t_end, setup.dt, frame_interval, max_chunk)
     chunk_fn = chunk_function(step_fn, chunk)
     dt_arr = jnp.asarray(dt, state.position.dtype)
@@ -165,6 +174,11 @@ def simulate(
         nbrs = search.allocate(state.position)
     reallocations = 0
     compile_time = 0.0
+    if pressure_init is not None and int(state.step) == 0:
+        state, info = jax.jit(pressure_init)(state, nbrs, system, dt_arr)
+        if not bool(info.converged):
+            raise SimulationError(f"initial pressure solve did not converge (relative residual "
+                                  f"{float(info.residual):.3g})", 0, float(state.time), last_good_state=state)
     compiled = {}
     history = []
     frame_index = 0
@@ -179,6 +193,7 @@ def simulate(
     max_speed = 0.0
     max_compression = -math.inf
     energy_first = None
+    volume_first = None
     steps_done = 0
     run_time = 0.0
     try:
@@ -199,17 +214,24 @@ def simulate(
                 grow = reallocations * max(4, int(np.shape(nbrs.idx)[-1]) // 4)
                 nbrs = search.allocate(state.position, extra_capacity=grow)
             summary_chunk = reduce_stats(stats)
-            if summary_chunk["nonfinite"] or summary_chunk["escaped"]:
-                flags = np.asarray(stats.nonfinite) | np.asarray(stats.escaped)
-                first = int(np.argmax(flags))
-                reason = "non-finite position or velocity" if bool(np.asarray(stats.nonfinite)[first]) else \
-                    "particle left the domain"
+            if summary_chunk["nonfinite"] or summary_chunk["escaped"] or summary_chunk["solver_failed"]:
+                nonfinite, escaped = np.asarray(stats.nonfinite), np.asarray(stats.escaped)
+                failed = np.asarray(stats.solver_failed)
+                first = int(np.argmax(nonfinite | escaped | failed))
+                if nonfinite[first]:
+                    reason = "non-finite position or velocity"
+                elif escaped[first]:
+                    reason = "particle left the domain"
+                else:
+                    reason = (f"pressure solve did not converge (relative residual "
+                              f"{float(np.asarray(stats.solver_residual)[first]):.3g})")
                 # re-run up to the failing step to name the particle
                 bad_state = _replay(step_fn, state, nbrs, system, dt_arr, first + 1)
                 raise SimulationError(reason, int(state.step) + first + 1, float(state.time) + (first + 1) * dt,
                                       particle=_first_bad(bad_state, system), last_good_state=state)
             if energy_first is None:
                 energy_first = float(stats.energy[0])
+                volume_first = float(stats.volume[0])
             state, nbrs = new_state, new_nbrs
             steps_done += chunk
             max_speed = max(max_speed, summary_chunk["max_speed"])
@@ -247,6 +269,9 @@ def simulate(
             "max_compression": max_compression,
             "energy_initial": energy_first,
             "energy_final": history[-1]["energy_last"] if history else None,
+            "volume_initial": volume_first,
+            "volume_final": history[-1]["volume_last"] if history else None,
+            "solver_residual_max": max((h["solver_residual_max"] for h in history), default=None),
         },
         "status": "ok",
     }

@@ -89,7 +89,7 @@ def central_difference(neighbor: NeighborSearch):
         energy = kinetic_energy(0.5 * (v + v_new), particles) + potential
         p = pressure(rho, system)
         new_state = State(position=x_new, velocity=v_new, pressure=p,
-                          time=state.time + dt, step=state.step + 1)
+                          time=state.time + dt, step=state.step + 1, pressure_half=state.pressure_half)
         stats = step_stats(new_state, rho, system, energy=energy, overflow=did_overflow(nbrs))
         return new_state, nbrs, stats
 

@@ -84,6 +84,9 @@ __all__ = [
     "rayleigh_dissipation",
     "pressure",
     "density",
+    "constraint_density",
+    "pressure_energy",
+    "discrete_lagrangian_fractional",
 ]
 
 
@@ -251,6 +254,61 @@ def density(position, system: System, pairs: Pairs) -> jax.Array:
     geom = pair_geometry(position, pairs, system.space, system.model.kernel, system.model.h)
     return density_from_geometry(geom, system.particles.mass, system.model.kernel, system.model.h,
                                  system.particles.density_offset)
+
+
+def constraint_density(position, system: System, pairs: Pairs) -> jax.Array:
+    """Summation density whose derivatives ignore wall-wall pairs (the projection's density).
+
+    Its value equals :func:`density`. Wall-wall pairs depend on no degree of freedom; their
+    contribution is held constant (``stop_gradient``), so the density *rate* of a wall
+    particle counts only its fluid neighbours, and the relative motion of a moving lid and
+    the fixed side walls stays out of the incompressibility constraint (eq. 36).
+    """
+    model = system.model
+    geom = pair_geometry(position, pairs, system.space, model.kernel, model.h)
+    fluid = system.particles.fluid
+    wall_wall = ~(pairs.of_i(fluid) | pairs.of_j(fluid))
+    w = jnp.where(geom.mask, model.kernel(geom.r, model.h), 0.0)
+    w = jnp.where(wall_wall, jax.lax.stop_gradient(w), w)
+    mass = system.particles.mass
+    rho = mass * model.kernel(jnp.zeros((), mass.dtype), model.h) + pairs.sum_over_j(w * pairs.of_j(mass))
+    return rho + system.particles.density_offset
+
+
+def pressure_energy(position, pressure_half, system: System, pairs: Pairs) -> jax.Array:
+    r"""The position-dependent pressure terms of eq. (23) at step n, as a potential.
+
+    In eq. (23) the term :math:`-\sum_a \tfrac12 p_a (J^{n+1}_a + J^n_a - 2) V^0_a`
+    (p tension-positive) depends on :math:`x_n` through :math:`J^n` in both
+    :math:`L_{n,n+1}` (with :math:`p^{n+1/2}`) and :math:`L_{n-1,n}` (with
+    :math:`p^{n-1/2}`). With the pressure :math:`P = -p` and the average
+    :math:`\bar P = (P^{n-1/2} + P^{n+1/2})/2` their sum is
+
+    .. math:: \Pi_P(\mathbf{x}) = -\sum_a \bar P_a V^0_a (J_a(\mathbf{x}) - 1),\quad
+        J_a = \rho_0/\rho_a ,
+
+    so the pressure force is :math:`-\nabla\Pi_P = \nabla_x \sum_a \bar P_a m_a/\rho_a`
+    (eq. 31); ``pressure_half`` is :math:`\bar P`.
+    """
+    rho0 = system.model.rest_density
+    rho = constraint_density(position, system, pairs)
+    J = rho0 / rho
+    return -jnp.sum(pressure_half * system.particles.mass / rho0 * (J - 1.0))
+
+
+def discrete_lagrangian_fractional(x_n, x_next, pressure_half, system: System, pairs: Pairs, dt) -> jax.Array:
+    r"""Eq. (23) (incompressible, :math:`\hat\Pi_{vol} = 0`) times dt, with P = -p:
+
+    .. math:: L_{n,n+1} = \Delta t\Big[K(v^{n+1/2}) - \Pi_{iso}(x_n) - \Pi_{ext}(x_n)
+        + \sum_a \tfrac12 P^{n+1/2}_a (J^{n+1}_a + J^n_a - 2) V^0_a\Big].
+    """
+    d = x_n.shape[-1]
+    v = jax.vmap(system.space.displacement)(x_next.reshape(-1, d), x_n.reshape(-1, d)).reshape(x_n.shape) / dt
+    rho0 = system.model.rest_density
+    j_n = rho0 / constraint_density(x_n, system, pairs)
+    j_next = rho0 / constraint_density(x_next, system, pairs)
+    vol = jnp.sum(0.5 * pressure_half * (j_next + j_n - 2.0) * system.particles.mass / rho0)
+    return dt * (kinetic_energy(v, system.particles) - isochoric_energy(x_n, system) - external_energy(x_n, system) + vol)
 
 
 def kinetic_energy(velocity, particles: Particles) -> jax.Array:

@@ -72,6 +72,7 @@ class Scene:
     allow_tension: bool = False
     initial_velocity: str = "zero"
     hydrostatic_start: bool = False
+    compressible_projection: bool = False
     cfl: float = 0.25
     dt: float | None = None
     frame_interval: float | None = None
@@ -257,7 +258,7 @@ def _coerce(scene: Scene, key: str, value):
     if key == "dim":
         if isinstance(value, bool) or not isinstance(value, int):
             raise SceneError(f"scene key dim={value!r} has the wrong type; expected an integer 2 or 3")
-    if key in ("no_slip", "allow_tension", "hydrostatic_start") and not isinstance(value, bool):
+    if key in ("no_slip", "allow_tension", "hydrostatic_start", "compressible_projection") and not isinstance(value, bool):
         raise SceneError(f"scene key {key}={value!r} has the wrong type; expected true or false")
     if expected is str and not isinstance(value, str):
         raise SceneError(f"scene key {key}={value!r} has the wrong type; expected a string")
@@ -399,18 +400,26 @@ def _wall_particles(scene: Scene, kernel: Kernel):
     return pos, vel
 
 
-def build(scene: Scene, dtype=jnp.float32) -> Setup:
-    """Build a preset or user scene: fluid from ``fluid_blocks``, walls from ``walls``."""
+def build(scene: Scene, dtype=jnp.float32, method: str = "wcsph") -> Setup:
+    """Build a preset or user scene: fluid from ``fluid_blocks``, walls from ``walls``.
+
+    ``method="isph"`` builds the model of the projection: incompressible (``k = inf``, the
+    paper's limit), or, with ``compressible_projection``, the quadratic volumetric energy of
+    eqs. (14)-(15) with bulk modulus :math:`k = \rho_0 c^2` (``c = sound_speed_factor *
+    reference_speed``; see :func:`vsph_jax.projection.compliance`); the time step comes from the
+    advective, viscous and body-force limits (no acoustic limit: the pressure is implicit).
+    """
     kernel = make_kernel(scene)
     fluid = fluid_lattice(scene)
     if fluid.shape[0] == 0:
         _fail(scene.name, "fluid_blocks", scene.fluid_blocks, "the scene has no fluid particles")
     wall_pos, wall_vel = _wall_particles(scene, kernel)
-    return build_from_particles(scene, fluid, _velocity_field(scene, fluid), wall_pos, wall_vel, dtype=dtype)
+    return build_from_particles(scene, fluid, _velocity_field(scene, fluid), wall_pos, wall_vel, dtype=dtype,
+                                method=method)
 
 
 def build_from_particles(scene: Scene, fluid_position, fluid_velocity, wall_position=None, wall_velocity=None,
-                         dtype=jnp.float32) -> Setup:
+                         dtype=jnp.float32, method: str = "wcsph") -> Setup:
     """Build a scene from explicit particles (the Python API for user-defined scenes).
 
     Args:
@@ -418,7 +427,10 @@ def build_from_particles(scene: Scene, fluid_position, fluid_velocity, wall_posi
             not used to place particles here.
         fluid_position, fluid_velocity: arrays (Nf, d).
         wall_position, wall_velocity: arrays (Nw, d) of boundary particles (optional).
+        method: ``"wcsph"`` or ``"isph"`` (see :func:`build`).
     """
+    if method not in ("wcsph", "isph"):
+        _fail(scene.name, "method", method, "allowed: 'wcsph', 'isph'")
     d = scene.dim
     fluid_position = np.asarray(fluid_position, np.float64).reshape(-1, d)
     fluid_velocity = np.asarray(fluid_velocity, np.float64).reshape(-1, d)
@@ -455,15 +467,18 @@ def build_from_particles(scene: Scene, fluid_position, fluid_velocity, wall_posi
     if scene.walls == "open_top" or scene.headroom > 0:
         hi_sp = hi_sp.copy()
         hi_sp[-1] = upper[-1] + max(scene.headroom, thick)
-    skin = 0.3 * h
+    # the projection evaluates densities at x^{n+1} with the list built at x^n: a wider skin
+    skin = 0.3 * h if method == "wcsph" else 0.6 * h
     cutoff = kernel.support * h
     space = make_space(lo_sp, hi_sp, periodic, margin=cutoff + skin + scene.dx)
 
     mass = boundaries.lattice_mass(kernel, h, scene.dx, scene.rest_density)
     offset_w = np.zeros((wall_position.shape[0],))
+    rep_w = np.arange(wall_position.shape[0])
     if wall_position.shape[0]:
         fill = boundaries.lattice(lower, upper, scene.dx)
         offset_w = boundaries.wall_density_offset(space, kernel, h, scene.rest_density, mass, wall_position, fill)
+        rep_w = boundaries.wall_representatives(wall_position, lower, upper, periodic, scene.dx)
 
     n_f, n_w = fluid_position.shape[0], wall_position.shape[0]
     position = np.concatenate([fluid_position, wall_position])
@@ -473,7 +488,11 @@ def build_from_particles(scene: Scene, fluid_position, fluid_velocity, wall_posi
 
     c = scene.sound_speed_factor * scene.reference_speed
     volumetric = None
-    if scene.equation_of_state == "tait":
+    if method == "isph":
+        # the projection with the finite bulk modulus of eqs. (14)-(15), k = rho0 c^2, or k = inf
+        if scene.compressible_projection:
+            volumetric = QuadraticEnergy(allow_tension=True, bulk_modulus=jnp.asarray(scene.rest_density * c * c, dtype))
+    elif scene.equation_of_state == "tait":
         volumetric = TaitEnergy.from_sound_speed(jnp.asarray(c, dtype), jnp.asarray(scene.rest_density, dtype),
                                                  gamma=7.0, allow_tension=scene.allow_tension)
     else:
@@ -488,14 +507,16 @@ def build_from_particles(scene: Scene, fluid_position, fluid_velocity, wall_posi
     gravity = None if scene.gravity is None else jnp.asarray(scene.gravity, dtype)
     model = Model(kernel=kernel, h=jnp.asarray(h, dtype), rest_density=jnp.asarray(scene.rest_density, dtype),
                   volumetric=volumetric, gravity=gravity, dissipation=tuple(dissipation))
+    representative = np.concatenate([np.arange(n_f), n_f + rep_w]).astype(np.int32)
     particles = Particles(mass=jnp.full((n_f + n_w,), mass, dtype), kind=jnp.asarray(kind),
-                          density_offset=jnp.asarray(offset, dtype))
+                          density_offset=jnp.asarray(offset, dtype), representative=jnp.asarray(representative))
     system = System(particles=particles, model=model, space=space)
     state = State.create(jnp.asarray(position, dtype), jnp.asarray(velocity, dtype))
 
     g_mag = 0.0 if scene.gravity is None else float(np.linalg.norm(scene.gravity))
-    limits = time_step_limits(h, scene.reference_speed, sound_speed=c, viscosity=scene.viscosity,
-                              gravity=g_mag, cfl=scene.cfl)
-    dt = scene.dt if scene.dt is not None else min(v for k, v in limits.items() if v is not None and k != "advective")
+    limits = time_step_limits(h, scene.reference_speed, sound_speed=c if method == "wcsph" else None,
+                              viscosity=scene.viscosity, gravity=g_mag, cfl=scene.cfl)
+    excluded = "advective" if method == "wcsph" else "acoustic"
+    dt = scene.dt if scene.dt is not None else min(v for k, v in limits.items() if v is not None and k != excluded)
     return Setup(scene=scene, system=system, state=state, cutoff=cutoff, skin=skin, dt=float(dt),
                  dt_limits=limits, n_fluid=n_f, n_wall=n_w)

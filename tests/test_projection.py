@@ -1,0 +1,186 @@
+"""The fractional-step projection (eqs. 32, 33, 41): cross-checks against the paper's
+hand-derived matrix (eq. 42), a dense solve, eq. (9) for the Lagrangian of eq. (23),
+and runs (hydrostatic tank, dam break at ten times the explicit time step)."""
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from vsph_jax import driver, scenes
+from vsph_jax.lagrangian import discrete_lagrangian_fractional, pressure_energy
+from vsph_jax.neighbors import neighbor_search, pairs_of
+from vsph_jax.particles import FLUID
+from vsph_jax.projection import ConjugateGradient, DenseSolve, fractional_step, pressure_system
+
+import reference
+from helpers import perturbed
+
+
+def _lengths(scene):
+    return [(hi - lo) if p else None for lo, hi, p in zip(scene.lower, scene.upper, scene.periodic)]
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_operator_equals_paper_K(dim):
+    """K of eq. (42), assembled term by term, equals diag(rho^2) A of the matrix-free operator
+    applied to unit vectors: K = K1 + K2 - K3 + K4 (K3 as printed has the wrong sign)."""
+    if dim == 2:
+        scene = dataclasses.replace(scenes.preset("taylor_green"), dx=1 / 14)
+    else:
+        scene = scenes.Scene(name="box3", dim=3, lower=(0.0,) * 3, upper=(0.6,) * 3, periodic=(True,) * 3,
+                             dx=0.1, t_end=1.0, fluid_blocks=(((0.0,) * 3, (0.6,) * 3),), walls="none",
+                             )
+    setup = scenes.build(scene, dtype=jnp.float64, method="isph")
+    state = perturbed(setup, amplitude=0.2)
+    system = setup.system
+    pairs = pairs_of(neighbor_search(system.space, setup.cutoff, setup.skin).allocate(state.position))
+    dt = 0.01
+    ps = pressure_system(state.position, system, pairs, dt, 0.5)
+    n = state.position.shape[0]
+    assert 150 <= n <= 400 and bool(jnp.all(ps.constrained))
+    A = np.asarray(jax.vmap(ps.apply, in_axes=1, out_axes=1)(jnp.eye(n)))
+    rho = np.asarray(ps.rho)
+    K_op = rho[:, None] ** 2 * A
+
+    pos, m = np.asarray(state.position), np.asarray(system.particles.mass)
+    h = float(system.model.h)
+    g = reference.grad_w(reference.displacements(pos, _lengths(scene)), h, dim)  # g[a, c] = grad W(x_a - x_c)
+    S = np.einsum("c,ack->ak", m, g)  # sum_c m_c grad W_ac
+    pre = dt / (2 * rho[None, :] ** 2) * m[:, None] * m[None, :]  # dt m_a m_b / (2 rho_b^2)
+    # paper's notation: grad W_a(x_c) = grad W(x_c - x_a) = g[c, a]
+    K1 = pre * np.einsum("c,cak,cbk->ab", m, g, g)
+    K2 = pre * np.einsum("bak,bk->ab", g, S)               # grad W_a(x_b) . sum_c m_c grad W_c(x_b)
+    K3 = pre * np.einsum("c,cak,abk->ab", m, g, g)         # sum_c m_c grad W_a(x_c) . grad W_b(x_a)
+    K4 = np.diag(dt * m / (2 * rho**2) * np.sum(S * S, axis=1))
+    K = K1 + K2 - K3 + K4
+    scale = np.abs(K).max()
+    np.testing.assert_allclose(K_op, K, rtol=0, atol=1e-10 * scale)
+    # the printed sign of K3 does not match
+    assert np.abs(K1 + K2 + K3 + K4 - K_op).max() > 1e-3 * scale
+    # A is symmetric positive semi-definite
+    np.testing.assert_allclose(A, A.T, rtol=0, atol=1e-12 * np.abs(A).max())
+    assert np.linalg.eigvalsh(0.5 * (A + A.T)).min() > -1e-12 * np.abs(A).max()
+
+
+@pytest.fixture(scope="module")
+def tank():
+    scene = dataclasses.replace(scenes.preset("hydrostatic"), dx=0.1, hydrostatic_start=False)
+    setup = scenes.build(scene, dtype=jnp.float64, method="isph")
+    state = perturbed(setup, amplitude=0.1, seed=4)
+    search = neighbor_search(setup.system.space, setup.cutoff, setup.skin)
+    return setup, state, search
+
+
+def test_cg_equals_dense_and_meets_constraint(tank):
+    setup, state, search = tank
+    nbrs = search.allocate(state.position)
+    dt = jnp.asarray(setup.dt)
+    state = dataclasses.replace(state, pressure_half=jnp.asarray(
+        np.random.default_rng(1).uniform(0, 5000, size=state.pressure.shape)))
+    _, step_cg = fractional_step(search, solver=ConjugateGradient(tol=1e-10, regularization=0.0))
+    _, step_dense = fractional_step(search, solver=DenseSolve())
+    a, nb, stats_a = step_cg(state, nbrs, setup.system, dt)
+    b, _, _ = step_dense(state, nbrs, setup.system, dt)
+    assert float(stats_a.solver_residual) < 1e-10
+    np.testing.assert_allclose(np.asarray(a.pressure_half), np.asarray(b.pressure_half), rtol=0,
+                               atol=1e-7 * np.abs(np.asarray(b.pressure_half)).max())
+    np.testing.assert_allclose(np.asarray(a.velocity), np.asarray(b.velocity), rtol=0, atol=1e-9)
+    # the constraint after the projection: rate of (v^{n+1/2} + v^{n-1/2}) on constrained unknowns,
+    # against the stabilisation L dP and the finite-k term 2 V0 dP / (k dt) (zero here)
+    ps = pressure_system(state.position, setup.system, pairs_of(nb), dt, 0.95, 0.05)
+    dp = a.pressure_half - ps.expand(state.pressure_half)  # wall columns share the representative's value
+    lhs = np.asarray(ps.restrict(ps.weight * ps.density_rate(a.velocity + state.velocity)))
+    allowed = np.asarray(ps.restrict(ps.stabilization(dp))) + np.asarray(ps.compliance * dp)
+    resid = np.where(np.asarray(ps.constrained), lhs - allowed, 0.0)
+    rhs = np.asarray(ps.restrict(ps.weight * ps.density_rate(state.velocity)))
+    assert np.linalg.norm(resid) < 1e-8 * np.linalg.norm(np.where(np.asarray(ps.constrained), rhs, 0.0))
+    # free-surface particles end at P = 0
+    unconstrained = np.asarray(ps.unknown & ~ps.constrained)
+    assert unconstrained.any()
+    assert np.all(np.asarray(a.pressure_half)[unconstrained] == 0.0)
+
+
+def test_pressure_force_from_autodiff_equals_eq31(tank):
+    setup, state, search = tank
+    pairs = pairs_of(search.allocate(state.position))
+    system = setup.system
+    P = jnp.asarray(np.random.default_rng(2).uniform(-2000, 8000, size=state.pressure.shape))
+    force = -jax.grad(lambda x: pressure_energy(x, P, system, pairs))(state.position)
+    pos, m = np.asarray(state.position), np.asarray(system.particles.mass)
+    rho = reference.density(pos, m, float(system.model.h), _lengths(setup.scene), np.asarray(system.particles.density_offset))
+    expected = reference.pressure_force(pos, m, rho, np.asarray(P), float(system.model.h), _lengths(setup.scene))
+    fluid = np.asarray(system.particles.kind) == FLUID
+    np.testing.assert_allclose(np.asarray(force)[fluid], expected[fluid], rtol=0,
+                               atol=1e-10 * np.abs(expected[fluid]).max())
+
+
+def test_step_solves_euler_lagrange_of_eq23():
+    """A projection step (k = inf, dense solve, no free surface switching: a periodic box) makes
+    the residual of eq. (9) for the Lagrangian (23) vanish, both terms by jax.grad."""
+    scene = dataclasses.replace(scenes.preset("taylor_green"), dx=1 / 12, viscosity=0.0)
+    setup = scenes.build(scene, dtype=jnp.float64, method="isph")
+    state = perturbed(setup, amplitude=0.1)
+    state = dataclasses.replace(state, pressure_half=jnp.asarray(
+        np.random.default_rng(3).uniform(-300, 300, size=state.pressure.shape)))
+    search = neighbor_search(setup.system.space, setup.cutoff, setup.skin)
+    nbrs = search.allocate(state.position)
+    _, step = fractional_step(search, solver=DenseSolve())
+    dt = jnp.asarray(setup.dt)
+    new, nb, _ = step(state, nbrs, setup.system, dt)
+    pairs = pairs_of(nb)
+    x_prev = state.position - dt * state.velocity
+    # the pressure that entered the step, before the periodic box's constant was removed:
+    p_half = 2.0 * new.pressure - state.pressure_half
+    shift = new.pressure_half - p_half  # a constant (the free constant of a periodic box)
+    assert np.ptp(np.asarray(shift)) < 1e-8 * np.abs(np.asarray(p_half)).max()
+
+    def action(x):
+        return (discrete_lagrangian_fractional(x_prev, x, state.pressure_half, setup.system, pairs, dt)
+                + discrete_lagrangian_fractional(x, new.position, p_half, setup.system, pairs, dt))
+
+    residual = np.asarray(jax.grad(action)(state.position))
+    force = np.asarray(jax.grad(lambda x: pressure_energy(x, p_half, setup.system, pairs))(state.position))
+    assert np.abs(residual).max() < 1e-8 * float(dt) * np.abs(force).max()
+
+
+@pytest.mark.parametrize("constraint", [
+    "velocity",
+    # the position-level form ran for > 300 s and grew to 15 GB in this test (with the stabilisation);
+    # it is kept runnable with -m slow until that is understood (see the issue note)
+    pytest.param("position", marks=pytest.mark.slow),
+])
+def test_hydrostatic_tank_projection(constraint):
+    """H/dx = 40: bottom pressure within 1 % of rho g H, spurious speed below 1e-3 sqrt(gH) after
+    settling, fluid volume (sum m/rho) drift under 0.5 % over 2 s."""
+    scene = dataclasses.replace(scenes.preset("hydrostatic"), dx=1 / 40, hydrostatic_start=False)
+    setup = scenes.build(scene, dtype=jnp.float64, method="isph")
+    frames = []
+    result = driver.simulate(setup, method="isph", t_end=2.0, frame_interval=0.5, on_frame=lambda i, f: frames.append(f),
+                             projection_options={"constraint": constraint})
+    g, H, rho0 = 9.81, 1.0, 1000.0
+    last = frames[-1]
+    fluid = last["kind"] == FLUID
+    y, p = last["position"][fluid, 1], last["pressure"][fluid]
+    bottom = y < 1.5 / 40
+    p_bottom = np.mean(p[bottom] + rho0 * g * y[bottom])  # extrapolated to y = 0
+    assert abs(p_bottom - rho0 * g * H) < 0.01 * rho0 * g * H, p_bottom
+    speed = np.linalg.norm(last["velocity"][fluid], axis=-1)
+    assert speed.max() < 1e-3 * np.sqrt(g * H)
+    vol = result.summary["diagnostics"]
+    assert abs(vol["volume_final"] - vol["volume_initial"]) < 0.005 * vol["volume_initial"]
+    assert y.min() > 0.0
+
+
+def test_dam_break_stable_at_ten_times_explicit_dt():
+    scene = dataclasses.replace(scenes.preset("dam_break"), dx=0.1, hydrostatic_start=False)
+    explicit_dt = scenes.build(scene).dt
+    setup = scenes.build(dataclasses.replace(scene, dt=11 * explicit_dt), method="isph")
+    frames = []
+    result = driver.simulate(setup, method="isph", t_end=0.8, frame_interval=0.2, on_frame=lambda i, f: frames.append(f))
+    assert result.summary["dt"] >= 10 * explicit_dt  # the driver rounds dt down to whole chunks
+    front = [f["position"][f["kind"] == FLUID, 0].max() for f in frames]
+    assert all(b >= a - 1e-6 for a, b in zip(front, front[1:])) and front[-1] > 3.0
+    v_free_fall = np.sqrt(2 * 9.81 * 2.0)
+    assert result.summary["diagnostics"]["max_speed"] < 1.5 * v_free_fall

@@ -1,0 +1,479 @@
+r"""The variational fractional step (projection): eqs. (32), (33), (41), solved matrix-free.
+
+Notation: pressure :math:`P = -p` (compression positive; the paper's p is a
+tension-positive stress), :math:`V^0_a = m_a/\rho_0`, :math:`J_a = \rho_0/\rho_a`,
+:math:`G = D\rho(\mathbf{x}_n)` the Jacobian of the summation density (eq. 4), so
+that :math:`G\mathbf{w}` is the density rate of a velocity field w (eq. 35), a JVP,
+and :math:`G^T\mathbf{u}` is a VJP. :math:`D_w = \mathrm{diag}(m_a/\rho_a^2)`,
+:math:`M^{-1}` the inverse mass on fluid particles and zero on walls.
+
+Derivation. The position-dependent pressure terms of eq. (23) at step n give the
+potential :func:`~vsph_jax.lagrangian.pressure_energy`, whose force is
+:math:`\nabla_x\sum_a \bar P_a m_a/\rho_a = -G^T D_w \bar P`. The discrete
+Euler-Lagrange equation (9) for the Lagrangian of eq. (23) is then
+
+.. math::
+    M\frac{\mathbf{v}^{n+1/2} - \mathbf{v}^{n-1/2}}{\Delta t} = \mathbf{F}^n - \mathbf{T}'^n
+    - G^T D_w\,\tfrac12\big(P^{n-1/2} + P^{n+1/2}\big),
+
+(eqs. 26-31; eq. 26 prints :math:`\rho^0` where eq. 27 has the correct :math:`\rho^n`).
+With :math:`P^{n+1/2} = P^{n-1/2} + \Delta P` it splits into the explicit predictor
+
+.. math:: \tilde{\mathbf{v}} = \mathbf{v}^{n-1/2} + \Delta t M^{-1}\big[\mathbf{F}^n
+    - \mathbf{T}'^n - G^T D_w P^{n-1/2}\big] \qquad (32)
+
+(forces by ``jax.grad`` of the Lagrangian with :math:`P^{n-1/2}` frozen, viscosity by
+``jax.grad`` of the Rayleigh function) and the correction
+
+.. math:: \mathbf{v}^{n+1/2} = \tilde{\mathbf{v}} - \tfrac{\Delta t}{2} M^{-1} G^T D_w \Delta P. \qquad (33)
+
+The incompressibility condition at n (eqs. 36-38) asks that the density rate of the
+central velocity vanish, :math:`G(\mathbf{v}^{n+1/2} + \mathbf{v}^{n-1/2}) = 0`.
+Substituting (33) (eq. 39) gives the pressure-increment system
+
+.. math:: \tfrac{\Delta t}{2}\, G M^{-1} G^T D_w\,\Delta P = G(\tilde{\mathbf{v}} + \mathbf{v}^{n-1/2}),
+
+whose right-hand side is the density rate of :math:`\tilde v + v^{n-1/2}`: eq. (41) as
+printed has :math:`v^{n+1/2}` (unknown) in place of :math:`v^{n-1/2}`. Multiplying by
+:math:`D_w` makes it symmetric positive (semi-)definite, and that is what CG solves:
+
+.. math:: A\,\Delta P = D_w G(\tilde{\mathbf{v}} + \mathbf{v}^{n-1/2}),\qquad
+    A = \tfrac{\Delta t}{2}(D_w G) M^{-1} (D_w G)^T .
+
+The paper's matrix of eq. (42), in its convention (rows times :math:`m_a`, unknown
+:math:`\Delta p = -\Delta P`), is :math:`K = \tfrac{\Delta t}{2}\,\mathrm{diag}(m)\,G M^{-1} G^T
+D_w = \mathrm{diag}(\rho^2) A`, and :math:`K = K^1 + K^2 - K^3 + K^4`: :math:`K^3` as printed
+has the wrong sign (``tests/test_projection.py`` assembles all four terms and compares).
+
+Matrix-free: ``jax.linearize`` of the density at :math:`x_n` gives G once per step and
+``jax.linear_transpose`` its transpose, so CG iterations do not re-evaluate kernels.
+
+Boundary conditions (all from the same Lagrangian):
+    * Walls take part in the constraint. A wall particle's density (fluid neighbours only,
+      :func:`~vsph_jax.lagrangian.constraint_density`) must not change: the fluid may not
+      compress against, or penetrate, the wall. Walls have pressure unknowns (their pressure
+      pushes the fluid through the symmetric pair force) but no velocity unknowns
+      (:math:`M^{-1} = 0` there). We chose this over extrapolating a wall pressure because it
+      keeps the operator symmetric and the wall force variational.
+    * Free surface: a fluid or wall particle whose density is below
+      ``free_surface_threshold`` times :math:`\rho_0` (deficient kernel support; wall
+      particles above the water line too) carries no constraint: its :math:`P^{n+1/2}` is set
+      to 0 (a Dirichlet value: :math:`\Delta P = -P^{n-1/2}` there) and the known part moves to
+      the right-hand side. The mask is discrete: gradients treat it as a constant.
+    * A periodic box (no wall, no free surface): :math:`G^T D_w` has a near-null mode (a
+      nearly uniform pressure exerts almost no force). CG started from zero keeps the solution
+      in the Krylov space of the right-hand side; the free constant is then fixed by removing
+      the volume-weighted mean of :math:`P^{n+1/2}` (a uniform pressure exerts no net force).
+
+Beyond the paper, ``constraint="position"`` enforces eq. (20) itself,
+:math:`J^{n+1}_a + J^n_a = 2`, by Newton iterations whose linear step is the same CG solve
+(the operator at :math:`x_n` approximates the Jacobian :math:`\partial J^{n+1}/\partial\Delta P =
+\tfrac{\rho_0 \Delta t}{m} A`); it stops the density drift that the velocity-level form lets
+accumulate.
+
+References:
+    Kulasegaram & Bonet, sections 4-5, eqs. (16)-(20), (23)-(42); Cummins & Rudman (1999) and
+    Shao & Lo (2003) for projection SPH.
+"""
+from __future__ import annotations
+
+import abc
+import dataclasses
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jax.scipy.sparse.linalg as jsl
+
+from .diagnostics import step_stats
+from .lagrangian import System, constraint_density, external_energy, kinetic_energy, pressure_energy, rayleigh_dissipation
+from .neighbors import NeighborList, NeighborSearch, did_overflow, pairs_of
+from .particles import State
+
+__all__ = ["LinearSolver", "ConjugateGradient", "DenseSolve", "SolveInfo", "fractional_step", "PressureSystem",
+           "pressure_system"]
+
+
+class SolveInfo(eqx.Module):
+    """Returned by every pressure solve: the true relative residual and whether it met tol."""
+
+    residual: jax.Array
+    tolerance: jax.Array
+    converged: jax.Array
+
+
+class LinearSolver(eqx.Module):
+    """Strategy for solving the SPD pressure system A x = b (matrix-free)."""
+
+    @abc.abstractmethod
+    def solve(self, operator, rhs, diagonal, n: int, scale):
+        """Return (x, SolveInfo).
+
+        Convergence is ``|A x - b| <= tol * max(|b|, scale)``: ``scale`` is the norm the
+        right-hand side would have if the flow were fully compressive (see
+        :func:`fractional_step`), so a flow that is already divergence-free (|b| at
+        round-off) does not ask CG for digits that are not there.
+        """
+
+
+def _info(operator, x, rhs, tol, scale):
+    r = operator(x) - rhs
+    b = jnp.maximum(jnp.linalg.norm(rhs), scale)
+    rel = jnp.where(b > 0, jnp.linalg.norm(r) / jnp.where(b > 0, b, 1.0), jnp.linalg.norm(r))
+    return SolveInfo(residual=rel, tolerance=jnp.asarray(tol, rel.dtype), converged=rel <= tol)
+
+
+class ConjugateGradient(LinearSolver):
+    """``jax.scipy.sparse.linalg.cg`` with an optional Jacobi preconditioner.
+
+    jax.scipy's CG reports no convergence, so the true residual ``|A x - b| / |b|`` is
+    computed after the solve and returned. Gradients flow through the solve implicitly
+    (``lax.custom_linear_solve``).
+    """
+
+    tol: float = eqx.field(static=True, default=1e-6)
+    maxiter: int = eqx.field(static=True, default=2000)
+    jacobi: bool = eqx.field(static=True, default=True)
+    regularization: float = eqx.field(static=True, default=1e-10)
+
+    def solve(self, operator, rhs, diagonal, n, scale):
+        """Solve (A + eps diag(A)) x = b; the reported residual is that of A x = b.
+
+        The shift ``eps = regularization`` keeps CG from breaking down on the exact null
+        modes of a perfect lattice (uniform and period-2 pressure patterns exert no force
+        on a regular lattice, so a periodic box starts singular); it must stay well below
+        ``tol`` times the smallest resolved eigenvalue (about 1e-3 of diag(A)).
+        """
+        precond = None
+        if self.jacobi:
+            inv_d = jnp.where(diagonal > 0, 1.0 / jnp.where(diagonal > 0, diagonal, 1.0), 0.0)
+            precond = lambda v: inv_d * v  # noqa: E731
+        shifted = lambda v: operator(v) + self.regularization * diagonal * v  # noqa: E731
+        x, _ = jsl.cg(shifted, rhs, tol=self.tol, atol=self.tol * scale, maxiter=self.maxiter, M=precond)
+        return x, _info(operator, x, rhs, self.tol, scale)
+
+
+class DenseSolve(LinearSolver):
+    """Assemble A column by column and solve densely (tests and tiny systems only)."""
+
+    tol: float = eqx.field(static=True, default=1e-8)
+
+    def solve(self, operator, rhs, diagonal, n, scale):
+        eye = jnp.eye(n, dtype=rhs.dtype)
+        a = jax.vmap(operator, in_axes=1, out_axes=1)(eye)
+        active = diagonal > 0
+        # rows/columns without a constraint are identity rows with zero right-hand side
+        a = jnp.where(active[:, None] & active[None, :], a, jnp.where(jnp.eye(n, dtype=bool), 1.0, 0.0))
+        x = jnp.linalg.solve(a, jnp.where(active, rhs, 0.0))
+        return x, _info(operator, x, rhs, self.tol, scale)
+
+
+class PressureSystem(eqx.Module):
+    """The linearised pressure-increment system at x_n (built once per step).
+
+    Unknowns live on fluid particles and on the wall *representatives*; every other wall
+    particle copies its representative's pressure (``expand``), and its constraint row is
+    added to the representative's (``restrict``): the operator is :math:`S^T A S`.
+    """
+
+    rho: jax.Array
+    weight: jax.Array          # D_w = m / rho^2
+    inv_mass: jax.Array        # 1/m on fluid, 0 on walls
+    representative: jax.Array  # int (N,)
+    unknown: jax.Array         # bool: carries a pressure unknown (fluid, wall representatives)
+    constrained: jax.Array     # bool: an unknown that carries the incompressibility constraint
+    dt: jax.Array
+    compliance: jax.Array      # 2 m / (rho0 k dt): the finite-k term of eqs. (14)-(15), 0 for k = inf
+    stab_j: jax.Array          # pair partner indices (as the neighbour pairs) for the stabilisation
+    stab_w: jax.Array          # pair weights beta * (-W'(r)/r) >= 0, zero for inactive pairs
+    stab_pairs: object
+    jvp_fn: object
+    vjp_fn: object
+
+    def expand(self, y):
+        return y[self.representative]
+
+    def restrict(self, z):
+        return jax.ops.segment_sum(z, self.representative, num_segments=z.shape[0])
+
+    def density_rate(self, velocity):
+        """G w: the density rate of the velocity field w (eq. 35)."""
+        return self.jvp_fn(velocity)
+
+    def pressure_acceleration(self, dp):
+        """-M^{-1} G^T D_w dP for a per-particle pressure field dP."""
+        (g_t,) = self.vjp_fn(self.weight * dp)
+        return -self.inv_mass[:, None] * g_t
+
+    def _particle_operator(self, dp):
+        a = -0.5 * self.dt * self.weight * self.density_rate(self.pressure_acceleration(dp))
+        return a + self.stabilization(dp)
+
+    def stabilization(self, dp):
+        """L dP = sum_b beta_ab (dP_a - dP_b): a compact pressure Laplacian (symmetric, PSD, zero on
+        constant and linear fields in the bulk) that penalises the checkerboard modes of A."""
+        pairs = self.stab_pairs
+        return pairs.sum_over_j(self.stab_w * (pairs.of_i(dp) - pairs.of_j(dp)))
+
+    def apply(self, y):
+        """A' y = S^T A S y on the constrained unknowns (zero elsewhere): symmetric, PSD."""
+        y = jnp.where(self.constrained, y, 0.0)
+        out = self.restrict(self._particle_operator(self.expand(y))) + self.compliance * y
+        return jnp.where(self.constrained, out, 0.0)
+
+    def apply_from(self, y):
+        """Rows of the constrained unknowns, columns of any unknown (moves Dirichlet values)."""
+        return jnp.where(self.constrained, self.restrict(self._particle_operator(self.expand(y))), 0.0)
+
+
+def _diagonal(position, system: System, pairs, weight, inv_mass, dt):
+    r"""diag(A) matrix-free: :math:`\tfrac{\Delta t}{2} w_a^2 \sum_k m_k^{-1} |\partial\rho_a/\partial x_k|^2`
+    with :math:`\partial\rho_a/\partial x_a = \sum_b m_b\nabla W_{ab}`,
+    :math:`\partial\rho_a/\partial x_b = -m_b\nabla W_{ab}` (the kernel gradient is autodiff of W)."""
+    from .density import pair_geometry
+
+    model = system.model
+    geom = pair_geometry(position, pairs, system.space, model.kernel, model.h)
+    fluid = system.particles.fluid
+    keep = geom.mask & (pairs.of_i(fluid) | pairs.of_j(fluid))
+    grad = jnp.where(keep[..., None], model.kernel.gradient(geom.dx, model.h), 0.0)
+    m_j = pairs.of_j(system.particles.mass)[..., None]
+    self_term = pairs.sum_over_j(m_j * grad)
+    cross = pairs.sum_over_j((m_j[..., 0] ** 2) * pairs.of_j(inv_mass) * jnp.sum(grad * grad, axis=-1))
+    total = inv_mass * jnp.sum(self_term * self_term, axis=-1) + cross
+    return 0.5 * dt * weight**2 * total
+
+
+def compliance(system: System, dt):
+    r"""The finite-bulk-modulus term :math:`2 V^0_a/(k\,\Delta t)` (zero when incompressible).
+
+    With eq. (15), :math:`\hat\Pi = \tfrac12\int p^2/k`, stationarity in p (eq. 20) reads
+    :math:`\tfrac12(J^{n+1} + J^n - 2) = -P^{n+1/2}/k`; its rate form
+    :math:`D J^n[\tfrac12(v^{n+1/2} + v^{n-1/2})] = -\Delta P/(k\Delta t)` adds
+    :math:`2 m_a/(\rho_0 k \Delta t)` to the diagonal of A. Only
+    :class:`~vsph_jax.lagrangian.QuadraticEnergy` (eqs. 14-15) is allowed here.
+    """
+    from .lagrangian import QuadraticEnergy
+
+    vol = system.model.volumetric
+    if vol is None:
+        return jnp.zeros_like(system.particles.mass)
+    if not isinstance(vol, QuadraticEnergy):
+        raise ValueError(f"the projection takes volumetric=None (incompressible) or QuadraticEnergy (eqs. 14-15), "
+                         f"got volumetric={type(vol).__name__}")
+    return 2.0 * system.particles.mass / (system.model.rest_density * vol.bulk_modulus * dt)
+
+
+def pressure_system(position, system: System, pairs, dt, free_surface_threshold, stabilization=0.0) -> PressureSystem:
+    rho_fn = lambda x: constraint_density(x, system, pairs)  # noqa: E731
+    rho, jvp_fn = jax.linearize(rho_fn, position)
+    vjp_fn = jax.linear_transpose(jvp_fn, position)
+    particles = system.particles
+    n = position.shape[0]
+    rep = jnp.arange(n, dtype=jnp.int32) if particles.representative is None else particles.representative
+    unknown = rep == jnp.arange(n, dtype=rep.dtype)
+    inv_mass = jnp.where(particles.fluid, 1.0 / particles.mass, 0.0)
+    weight = particles.mass / rho**2
+    constrained = unknown & (rho >= free_surface_threshold * system.model.rest_density)
+    stab_w = _stabilization_weights(position, system, pairs, weight, inv_mass, dt, stabilization)
+    return PressureSystem(rho=rho, weight=weight, inv_mass=inv_mass, representative=rep, unknown=unknown,
+                          constrained=constrained, dt=jnp.asarray(dt, position.dtype),
+                          compliance=ps_compliance(system, dt, rep), stab_j=pairs.j, stab_w=stab_w, stab_pairs=pairs,
+                          jvp_fn=jvp_fn, vjp_fn=vjp_fn)
+
+
+def _stabilization_weights(position, system, pairs, weight, inv_mass, dt, gamma):
+    r"""Pair weights :math:`\beta\,(-W'(r)/r)` of the pressure stabilisation, scaled so that its
+    diagonal is ``gamma`` times the mean diagonal of A over fluid particles (0 disables it)."""
+    from .density import pair_geometry
+
+    model = system.model
+    geom = pair_geometry(position, pairs, system.space, model.kernel, model.h)
+    safe_r = jnp.where(geom.r > 0, geom.r, 1.0)
+    kappa = jnp.where(geom.mask & (geom.r > 0), -model.kernel.dw_dr(geom.r, model.h) / safe_r, 0.0)
+    if not gamma:
+        return jnp.zeros_like(kappa)
+    fluid = system.particles.fluid
+    diag_a = _diagonal(position, system, pairs, weight, inv_mass, dt)
+    mean_a = jnp.sum(jnp.where(fluid, diag_a, 0.0)) / jnp.maximum(jnp.sum(fluid), 1)
+    row = pairs.sum_over_j(kappa)
+    mean_row = jnp.sum(jnp.where(fluid, row, 0.0)) / jnp.maximum(jnp.sum(fluid), 1)
+    return gamma * mean_a / mean_row * kappa
+
+
+def ps_compliance(system, dt, rep):
+    """Compliance per unknown: summed over a wall column, like every constraint row."""
+    c = compliance(system, dt)
+    return jax.ops.segment_sum(c, rep, num_segments=c.shape[0])
+
+
+def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None, constraint: str = "velocity",
+                    newton_iterations: int = 3, free_surface_threshold: float = 0.95, theta: float = 1.0,
+                    stabilization: float = 0.05):
+    """Build the projection step.
+
+    Args:
+        neighbor: neighbour-list factory.
+        solver: the pressure solve (default :class:`ConjugateGradient` with relative
+            tolerance 1e-6 in float64, 1e-3 in float32, where round-off bounds the attainable
+            residual near eps * cond(A)); a test swaps in :class:`DenseSolve`.
+        constraint: ``"velocity"`` (eqs. 36-41, the paper) or ``"position"`` (eq. 20 by
+            Newton iterations).
+        newton_iterations: for ``"position"``.
+        free_surface_threshold: rho / rho0 below which a particle is free surface.
+        theta: weight of :math:`v^{n-1/2}` in the velocity-level constraint
+            :math:`G(v^{n+1/2} + \theta v^{n-1/2}) = 0`; 1 is the paper's central form
+            (eqs. 37-38), 0 makes each :math:`v^{n+1/2}` divergence-free (see below).
+        stabilization: weight ``gamma`` of a compact pressure Laplacian L added to A (its
+            diagonal is ``gamma`` times A's mean diagonal); 0 is the paper's system. See below.
+
+    Returns:
+        ``(init_fn, step_fn)``. ``step_fn(state, nbrs, system, dt) -> (state, nbrs, stats)``.
+        ``init_fn(state, nbrs, system, dt) -> (state, info)`` sets the starting pressure
+        :math:`P^{-1/2}` (see below).
+
+    Starting pressure. The pressure of eq. (17) enters as the average
+    :math:`\tfrac12(P^{n-1/2} + P^{n+1/2})`, so :math:`P^{n+1/2}` carries a neutral mode
+    :math:`(-1)^n q` that the constraint cannot see: starting a tank at rest from P = 0
+    gives P alternating between 0 and twice the hydrostatic pressure. ``init_fn`` removes
+    it by solving once for the :math:`P^{-1/2}` that makes the first step's increment
+    vanish: with :math:`\Delta P = 0` the first step is consistent when
+    :math:`2A\,P = D_w G(2\mathbf{v}^{-1/2} + \Delta t M^{-1}\mathbf{F})`, the same operator.
+    The pressure that acts in step n, :math:`\bar P^n = P^{n-1/2} + \tfrac12\Delta P`, is what a
+    state's ``pressure`` (and a frame) holds; ``pressure_half`` is :math:`P^{n+1/2}`.
+
+    The central constraint's neutral mode. :math:`G_n(v^{n+1/2} + v^{n-1/2}) = 0` fixes only
+    the *average* of two successive velocities: the divergent part of :math:`v^{n+1/2}`
+    (measured by :math:`G_n`) is minus that of :math:`v^{n-1/2}`. In a fixed configuration this
+    alternating mode is neutral; in a moving one every step feeds it with
+    :math:`(G_n - G_{n-1})v^{n-1/2} = O(\Delta t)`, and we measured it growing (Taylor-Green,
+    20 x 20, dt at CFL 0.25: the pressure alternated in sign at 20-40 times the physical
+    amplitude within ten steps and grew without bound; the dam break blew up at t = 0.3 s).
+    Checkerboard modes. A is a product of two first-derivative operators (the exact projection):
+    on a near-regular lattice uniform and period-2 (checkerboard) pressure patterns exert almost
+    no force, so A is (nearly) singular there, and the small spurious divergence that a sheared
+    lattice shows along those patterns is removed by huge velocity corrections (we measured the
+    whole Taylor-Green velocity gone after one step at dt = 0.002). The stabilisation
+    :math:`(A + L)\Delta P = b`, L a compact SPH Laplacian, is the pressure stabilisation of mixed
+    finite elements (Brezzi-Pitkaranta): it is zero on constant and linear pressure fields, so a
+    smooth pressure is unchanged to O(h^2), and it lifts exactly the checkerboard modes. The
+    finite bulk modulus of eqs. (14)-(15) (:func:`compliance`) also regularises, but uniformly:
+    with c = 10 U it softened the smooth modes too (a tank at rest bounced like a weakly
+    compressible one), so it is an option, not the default.
+
+    ``theta < 1`` damps it by a factor :math:`-\theta` per step; ``theta = 0`` is the standard
+    projection :math:`G_n v^{n+1/2} = 0`, first order in the constraint's timing. The
+    position-level form (eq. 20) does not need it when it starts from :math:`J^0 = 1`.
+    """
+    if constraint not in ("velocity", "position"):
+        raise ValueError(f"constraint={constraint!r}; allowed: 'velocity', 'position'")
+    if not 0.0 <= theta <= 1.0:
+        raise ValueError(f"theta={theta!r}; expected a number in [0, 1]")
+    if not 0.0 < free_surface_threshold < 1.0:
+        raise ValueError(f"free_surface_threshold={free_surface_threshold!r}; expected a number in (0, 1)")
+    def get_solver(dtype):
+        if solver is not None:
+            return solver
+        if dtype == jnp.float64:
+            return ConjugateGradient(tol=1e-6, regularization=1e-10)
+        return ConjugateGradient(tol=1e-3, regularization=1e-6)
+
+    def explicit_force(x, v, p, system, pairs, rho):
+        def potential(y):
+            return external_energy(y, system) + pressure_energy(y, p, system, pairs)
+
+        force = -jax.grad(potential)(x)
+        if system.model.dissipation:
+            force = force - jax.grad(rayleigh_dissipation, argnums=1)(x, v, system, pairs, rho)
+        return force
+
+    def solve_with(ps, slv, diagonal, rhs, scale):
+        y, info = slv.solve(ps.apply, jnp.where(ps.constrained, rhs, 0.0), diagonal, rhs.shape[0], scale)
+        return jnp.where(ps.constrained, y, 0.0), info
+
+    def rhs_scale(ps, system, speed):
+        """|b| of a fully compressive flow: D_w rho0 |v| / h per constrained unknown."""
+        typical = ps.restrict(ps.weight * system.model.rest_density * speed / system.model.h)
+        return jnp.linalg.norm(jnp.where(ps.constrained, typical, 0.0))
+
+    def init_fn(state: State, nbrs: NeighborList, system: System, dt):
+        """Starting pressure P^{-1/2} (see above); returns (state, SolveInfo)."""
+        nbrs = neighbor.update(state.position, nbrs)
+        pairs = pairs_of(nbrs)
+        x, v = state.position, state.velocity
+        ps = pressure_system(x, system, pairs, dt, free_surface_threshold, stabilization)
+        zero = jnp.zeros_like(state.pressure)
+        force = explicit_force(x, v, zero, system, pairs, ps.rho)
+        fluid = system.particles.fluid[:, None]
+        v_tilde = jnp.where(fluid, v + dt * force / system.particles.mass[:, None], v)
+        diagonal = jnp.where(ps.constrained, ps.restrict(_diagonal(x, system, pairs, ps.weight, ps.inv_mass, dt))
+                             + ps.compliance, 0.0)
+        rhs = 0.5 * ps.restrict(ps.weight * ps.density_rate(v_tilde + v))
+        speed = jnp.linalg.norm(v_tilde, axis=-1) + jnp.linalg.norm(v, axis=-1)
+        y, info = solve_with(ps, get_solver(x.dtype), diagonal, rhs, 0.5 * rhs_scale(ps, system, speed))
+        p0 = ps.expand(y)
+        return dataclasses.replace(state, pressure=p0, pressure_half=p0), info
+
+    def step_fn(state: State, nbrs: NeighborList, system: System, dt):
+        particles = system.particles
+        nbrs = neighbor.update(state.position, nbrs)
+        pairs = pairs_of(nbrs)
+        x, v, p_old = state.position, state.velocity, state.pressure_half
+        fluid = particles.fluid[:, None]
+        n = x.shape[0]
+
+        ps = pressure_system(x, system, pairs, dt, free_surface_threshold, stabilization)
+        slv = get_solver(x.dtype)
+        # eq. (32): forces of the Lagrangian (23) at x_n with P^{n-1/2} frozen, and viscosity
+        force = explicit_force(x, v, p_old, system, pairs, ps.rho)
+        v_tilde = jnp.where(fluid, v + dt * force / particles.mass[:, None], v)
+
+        diagonal = jnp.where(ps.constrained, ps.restrict(_diagonal(x, system, pairs, ps.weight, ps.inv_mass, dt))
+                             + ps.compliance, 0.0)
+        # P^{n+1/2} = 0 on unknowns without a constraint (free surface): a Dirichlet value
+        known = jnp.where(ps.unknown & ~ps.constrained, -p_old, 0.0)
+        periodic_only = ~jnp.any(ps.unknown & ~ps.constrained)
+
+        scale = rhs_scale(ps, system, jnp.linalg.norm(v_tilde, axis=-1) + jnp.linalg.norm(v, axis=-1))
+
+        def solve(rhs):
+            return solve_with(ps, slv, diagonal, rhs, scale)
+
+        if constraint == "velocity":
+            rhs = ps.restrict(ps.weight * ps.density_rate(v_tilde + theta * v)) - ps.apply_from(known)
+            y, info = solve(rhs)
+            dp = y + known
+        else:
+            rho0 = system.model.rest_density
+            j_n = rho0 / ps.rho
+            to_rate = particles.mass / (rho0 * dt)
+            dp = known
+            info = None
+            for _ in range(newton_iterations):
+                v_new = jnp.where(fluid, v_tilde + 0.5 * dt * ps.pressure_acceleration(ps.expand(dp)), v)
+                x_new = system.space.shift(x, dt * v_new)
+                j_new = rho0 / constraint_density(x_new, system, pairs)
+                resid = ps.restrict(to_rate * (j_new + j_n - 2.0)) + ps.compliance * (ps.expand(p_old) + dp)
+                delta, info = solve(-resid)
+                dp = dp + delta
+        dp = ps.expand(dp)
+        p_new = ps.expand(p_old) + dp
+        # fix the free constant of pressure where nothing else does (periodic, no free surface)
+        vol = particles.mass / ps.rho
+        mean = jnp.sum(vol * p_new) / jnp.sum(vol)
+        p_new = jnp.where(periodic_only, p_new - mean, p_new)
+
+        v_new = jnp.where(fluid, v_tilde + 0.5 * dt * ps.pressure_acceleration(dp), v)
+        x_new = system.space.shift(x, dt * v_new)
+
+        p_mean = ps.expand(p_old) + 0.5 * dp
+        p_mean = jnp.where(periodic_only, p_mean - jnp.sum(vol * p_mean) / jnp.sum(vol), p_mean)
+        new_state = State(position=x_new, velocity=v_new, pressure=p_mean, time=state.time + dt, step=state.step + 1,
+                          pressure_half=p_new)
+        energy = kinetic_energy(0.5 * (v + v_new), particles) + external_energy(x, system)
+        stats = step_stats(new_state, ps.rho, system, energy=energy, overflow=did_overflow(nbrs),
+                           solver_residual=info.residual, solver_failed=~info.converged,
+                           free_surface=jnp.sum(particles.fluid & ~ps.constrained))
+        return new_state, nbrs, stats
+
+    return init_fn, step_fn
