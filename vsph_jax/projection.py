@@ -184,7 +184,6 @@ class PressureSystem(eqx.Module):
     constrained: jax.Array     # bool: an unknown that carries the incompressibility constraint
     dt: jax.Array
     compliance: jax.Array      # 2 m / (rho0 k dt): the finite-k term of eqs. (14)-(15), 0 for k = inf
-    stab_j: jax.Array          # pair partner indices (as the neighbour pairs) for the stabilisation
     stab_w: jax.Array          # pair weights beta * (-W'(r)/r) >= 0, zero for inactive pairs
     stab_pairs: object
     jvp_fn: object
@@ -278,7 +277,7 @@ def pressure_system(position, system: System, pairs, dt, free_surface_threshold,
     stab_w = _stabilization_weights(position, system, pairs, weight, inv_mass, dt, stabilization)
     return PressureSystem(rho=rho, weight=weight, inv_mass=inv_mass, representative=rep, unknown=unknown,
                           constrained=constrained, dt=jnp.asarray(dt, position.dtype),
-                          compliance=ps_compliance(system, dt, rep), stab_j=pairs.j, stab_w=stab_w, stab_pairs=pairs,
+                          compliance=ps_compliance(system, dt, rep), stab_w=stab_w, stab_pairs=pairs,
                           jvp_fn=jvp_fn, vjp_fn=vjp_fn)
 
 
@@ -432,7 +431,8 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
                              + ps.compliance, 0.0)
         # P^{n+1/2} = 0 on unknowns without a constraint (free surface): a Dirichlet value
         known = jnp.where(ps.unknown & ~ps.constrained, -p_old, 0.0)
-        periodic_only = ~jnp.any(ps.unknown & ~ps.constrained)
+        # no Dirichlet value anywhere (periodic box, closed cavity): the pressure's constant is free
+        no_dirichlet = ~jnp.any(ps.unknown & ~ps.constrained)
 
         scale = rhs_scale(ps, system, jnp.linalg.norm(v_tilde, axis=-1) + jnp.linalg.norm(v, axis=-1))
 
@@ -461,13 +461,13 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
         # fix the free constant of pressure where nothing else does (periodic, no free surface)
         vol = particles.mass / ps.rho
         mean = jnp.sum(vol * p_new) / jnp.sum(vol)
-        p_new = jnp.where(periodic_only, p_new - mean, p_new)
+        p_new = jnp.where(no_dirichlet, p_new - mean, p_new)
 
         v_new = jnp.where(fluid, v_tilde + 0.5 * dt * ps.pressure_acceleration(dp), v)
         x_new = system.space.shift(x, dt * v_new)
 
         p_mean = ps.expand(p_old) + 0.5 * dp
-        p_mean = jnp.where(periodic_only, p_mean - jnp.sum(vol * p_mean) / jnp.sum(vol), p_mean)
+        p_mean = jnp.where(no_dirichlet, p_mean - jnp.sum(vol * p_mean) / jnp.sum(vol), p_mean)
         new_state = State(position=x_new, velocity=v_new, pressure=p_mean, time=state.time + dt, step=state.step + 1,
                           pressure_half=p_new)
         energy = kinetic_energy(0.5 * (v + v_new), particles) + external_energy(x, system)
