@@ -33,6 +33,7 @@ from .scenes import Setup
 __all__ = ["SimulationError", "RunResult", "simulate", "plan_steps", "METHODS"]
 
 METHODS = ("wcsph", "isph")
+MAX_REALLOCATIONS = 4  # per chunk; jax-md's extra capacity also grows the cell list, so unbounded growth can exhaust memory
 
 
 class SimulationError(RuntimeError):
@@ -198,6 +199,7 @@ def simulate(
     run_time = 0.0
     try:
         for k in range(total_chunks):
+            retries = 0
             while True:
                 key = jax.tree_util.tree_structure(nbrs), tuple(np.shape(nbrs.idx))
                 if key not in compiled:
@@ -211,7 +213,13 @@ def simulate(
                 if not bool(jnp.any(stats.overflow)):
                     break
                 reallocations += 1
-                grow = reallocations * max(4, int(np.shape(nbrs.idx)[-1]) // 4)
+                retries += 1
+                if retries > MAX_REALLOCATIONS:
+                    raise SimulationError(
+                        f"neighbour list still overflows after {MAX_REALLOCATIONS} reallocations of the same chunk "
+                        f"(capacity {int(np.shape(nbrs.idx)[-1])})", int(state.step), float(state.time),
+                        last_good_state=state)
+                grow = retries * max(4, int(np.shape(nbrs.idx)[-1]) // 4)
                 nbrs = search.allocate(state.position, extra_capacity=grow)
             summary_chunk = reduce_stats(stats)
             if summary_chunk["nonfinite"] or summary_chunk["escaped"] or summary_chunk["solver_failed"]:
