@@ -54,10 +54,9 @@ def pair_geometry(position: jax.Array, pairs: Pairs, space: Space, kernel: Kerne
     return PairGeometry(pairs=pairs, dx=dx, r=r, mask=mask)
 
 
-def density_from_geometry(geom: PairGeometry, mass, kernel: Kernel, h, offset=None, pair_mask=None) -> jax.Array:
-    """Eq. (4) from precomputed pair geometry; ``pair_mask`` drops further pairs."""
-    mask = geom.mask if pair_mask is None else geom.mask & pair_mask
-    w = jnp.where(mask, kernel(geom.r, h), 0.0)
+def density_from_geometry(geom: PairGeometry, mass, kernel: Kernel, h, offset=None) -> jax.Array:
+    """Eq. (4) from precomputed pair geometry."""
+    w = jnp.where(geom.mask, kernel(geom.r, h), 0.0)
     rho = mass * kernel(jnp.zeros((), mass.dtype), h) + geom.pairs.sum_over_j(w * geom.pairs.of_j(mass))
     if offset is not None:
         rho = rho + offset

@@ -84,6 +84,7 @@ def reduce_stats(stats: StepStats) -> dict:
         "volume_last": float(stats.volume[-1]),
         "solver_residual_max": float(jnp.max(stats.solver_residual)),
         "solver_failed": bool(jnp.any(stats.solver_failed)),
+        "free_surface_max": int(jnp.max(stats.free_surface)),
     }
 
 

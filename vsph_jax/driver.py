@@ -162,9 +162,10 @@ def simulate(
     if nbrs is not None:
         neighbor_format = format_of(nbrs)
     search = neighbor_search(system.space, setup.cutoff, setup.skin, format=neighbor_format)
-    if method == "isph" and type(system.model.volumetric).__name__ not in ("NoneType", "QuadraticEnergy"):
-        raise ValueError("method='isph' needs the projection's model: build the scene with scenes.build(scene, "
-                         "method='isph')")
+    if method == "isph":
+        from .projection import check_model
+
+        check_model(system)  # before any work
     pressure_init, step_fn = make_step(method, search, projection_options)
     dt, chunk, chunks_per_frame, n_frames = plan_steps(t_end, setup.dt, frame_interval, max_chunk)
     chunk_fn = chunk_function(step_fn, chunk)

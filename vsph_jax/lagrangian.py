@@ -302,8 +302,7 @@ def discrete_lagrangian_fractional(x_n, x_next, pressure_half, system: System, p
     .. math:: L_{n,n+1} = \Delta t\Big[K(v^{n+1/2}) - \Pi_{iso}(x_n) - \Pi_{ext}(x_n)
         + \sum_a \tfrac12 P^{n+1/2}_a (J^{n+1}_a + J^n_a - 2) V^0_a\Big].
     """
-    d = x_n.shape[-1]
-    v = jax.vmap(system.space.displacement)(x_next.reshape(-1, d), x_n.reshape(-1, d)).reshape(x_n.shape) / dt
+    v = _step_velocity(x_n, x_next, system, dt)
     rho0 = system.model.rest_density
     j_n = rho0 / constraint_density(x_n, system, pairs)
     j_next = rho0 / constraint_density(x_next, system, pairs)
@@ -370,10 +369,15 @@ def lagrangian(position, velocity, system: System, pairs: Pairs):
     return kinetic_energy(velocity, system.particles) - pi, rho
 
 
+def _step_velocity(x_n, x_next, system: System, dt):
+    """v^{n+1/2} = (x_{n+1} - x_n) / dt with the minimum-image displacement."""
+    d = x_n.shape[-1]
+    return jax.vmap(system.space.displacement)(x_next.reshape(-1, d), x_n.reshape(-1, d)).reshape(x_n.shape) / dt
+
+
 def discrete_lagrangian(x_n, x_next, system: System, pairs: Pairs, dt) -> jax.Array:
     r"""Eq. (6): :math:`L_{n,n+1} = \Delta t\,[\tfrac12 M(v,v) - \Pi(x_n)]`, v = (x_{n+1} - x_n)/dt."""
-    d = x_n.shape[-1]
-    v = jax.vmap(system.space.displacement)(x_next.reshape(-1, d), x_n.reshape(-1, d)).reshape(x_n.shape) / dt
+    v = _step_velocity(x_n, x_next, system, dt)
     return dt * lagrangian(x_n, v, system, pairs)[0]
 
 

@@ -91,7 +91,7 @@ from .neighbors import NeighborList, NeighborSearch, did_overflow, pairs_of
 from .particles import State
 
 __all__ = ["LinearSolver", "ConjugateGradient", "DenseSolve", "SolveInfo", "fractional_step", "PressureSystem",
-           "pressure_system"]
+           "pressure_system", "check_model", "compliance"]
 
 
 class SolveInfo(eqx.Module):
@@ -184,6 +184,7 @@ class PressureSystem(eqx.Module):
     constrained: jax.Array     # bool: an unknown that carries the incompressibility constraint
     dt: jax.Array
     compliance: jax.Array      # 2 m / (rho0 k dt): the finite-k term of eqs. (14)-(15), 0 for k = inf
+    particle_diagonal: jax.Array  # diag(A) per particle, before the wall-column reduction
     stab_w: jax.Array          # pair weights beta * (-W'(r)/r) >= 0, zero for inactive pairs
     stab_pairs: object
     jvp_fn: object
@@ -214,6 +215,10 @@ class PressureSystem(eqx.Module):
         pairs = self.stab_pairs
         return pairs.sum_over_j(self.stab_w * (pairs.of_i(dp) - pairs.of_j(dp)))
 
+    def jacobi_diagonal(self):
+        """The Jacobi preconditioner's diagonal on the constrained unknowns (zero elsewhere)."""
+        return jnp.where(self.constrained, self.restrict(self.particle_diagonal) + self.compliance, 0.0)
+
     def apply(self, y):
         """A' y = S^T A S y on the constrained unknowns (zero elsewhere): symmetric, PSD."""
         y = jnp.where(self.constrained, y, 0.0)
@@ -243,6 +248,17 @@ def _diagonal(position, system: System, pairs, weight, inv_mass, dt):
     return 0.5 * dt * weight**2 * total
 
 
+def check_model(system: System) -> None:
+    """The projection takes volumetric=None (k = inf) or QuadraticEnergy (eqs. 14-15); else a clear error."""
+    from .lagrangian import QuadraticEnergy
+
+    vol = system.model.volumetric
+    if vol is not None and not isinstance(vol, QuadraticEnergy):
+        raise ValueError(f"the projection takes volumetric=None (incompressible) or QuadraticEnergy (eqs. 14-15), "
+                         f"got volumetric={type(vol).__name__}; build the scene with scenes.build(scene, "
+                         f"method='isph')")
+
+
 def compliance(system: System, dt):
     r"""The finite-bulk-modulus term :math:`2 V^0_a/(k\,\Delta t)` (zero when incompressible).
 
@@ -252,14 +268,10 @@ def compliance(system: System, dt):
     :math:`2 m_a/(\rho_0 k \Delta t)` to the diagonal of A. Only
     :class:`~vsph_jax.lagrangian.QuadraticEnergy` (eqs. 14-15) is allowed here.
     """
-    from .lagrangian import QuadraticEnergy
-
+    check_model(system)
     vol = system.model.volumetric
     if vol is None:
         return jnp.zeros_like(system.particles.mass)
-    if not isinstance(vol, QuadraticEnergy):
-        raise ValueError(f"the projection takes volumetric=None (incompressible) or QuadraticEnergy (eqs. 14-15), "
-                         f"got volumetric={type(vol).__name__}")
     return 2.0 * system.particles.mass / (system.model.rest_density * vol.bulk_modulus * dt)
 
 
@@ -274,14 +286,15 @@ def pressure_system(position, system: System, pairs, dt, free_surface_threshold,
     inv_mass = jnp.where(particles.fluid, 1.0 / particles.mass, 0.0)
     weight = particles.mass / rho**2
     constrained = unknown & (rho >= free_surface_threshold * system.model.rest_density)
-    stab_w = _stabilization_weights(position, system, pairs, weight, inv_mass, dt, stabilization)
+    diag_a = _diagonal(position, system, pairs, weight, inv_mass, dt)
+    stab_w = _stabilization_weights(position, system, pairs, diag_a, stabilization)
     return PressureSystem(rho=rho, weight=weight, inv_mass=inv_mass, representative=rep, unknown=unknown,
                           constrained=constrained, dt=jnp.asarray(dt, position.dtype),
-                          compliance=ps_compliance(system, dt, rep), stab_w=stab_w, stab_pairs=pairs,
-                          jvp_fn=jvp_fn, vjp_fn=vjp_fn)
+                          compliance=ps_compliance(system, dt, rep), particle_diagonal=diag_a, stab_w=stab_w,
+                          stab_pairs=pairs, jvp_fn=jvp_fn, vjp_fn=vjp_fn)
 
 
-def _stabilization_weights(position, system, pairs, weight, inv_mass, dt, gamma):
+def _stabilization_weights(position, system, pairs, diag_a, gamma):
     r"""Pair weights :math:`\beta\,(-W'(r)/r)` of the pressure stabilisation, scaled so that its
     diagonal is ``gamma`` times the mean diagonal of A over fluid particles (0 disables it)."""
     from .density import pair_geometry
@@ -293,7 +306,6 @@ def _stabilization_weights(position, system, pairs, weight, inv_mass, dt, gamma)
     if not gamma:
         return jnp.zeros_like(kappa)
     fluid = system.particles.fluid
-    diag_a = _diagonal(position, system, pairs, weight, inv_mass, dt)
     mean_a = jnp.sum(jnp.where(fluid, diag_a, 0.0)) / jnp.maximum(jnp.sum(fluid), 1)
     row = pairs.sum_over_j(kappa)
     mean_row = jnp.sum(jnp.where(fluid, row, 0.0)) / jnp.maximum(jnp.sum(fluid), 1)
@@ -405,8 +417,7 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
         force = explicit_force(x, v, zero, system, pairs, ps.rho)
         fluid = system.particles.fluid[:, None]
         v_tilde = jnp.where(fluid, v + dt * force / system.particles.mass[:, None], v)
-        diagonal = jnp.where(ps.constrained, ps.restrict(_diagonal(x, system, pairs, ps.weight, ps.inv_mass, dt))
-                             + ps.compliance, 0.0)
+        diagonal = ps.jacobi_diagonal()
         rhs = 0.5 * ps.restrict(ps.weight * ps.density_rate(v_tilde + v))
         speed = jnp.linalg.norm(v_tilde, axis=-1) + jnp.linalg.norm(v, axis=-1)
         y, info = solve_with(ps, get_solver(x.dtype), diagonal, rhs, 0.5 * rhs_scale(ps, system, speed))
@@ -419,7 +430,6 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
         pairs = pairs_of(nbrs)
         x, v, p_old = state.position, state.velocity, state.pressure_half
         fluid = particles.fluid[:, None]
-        n = x.shape[0]
 
         ps = pressure_system(x, system, pairs, dt, free_surface_threshold, stabilization)
         slv = get_solver(x.dtype)
@@ -427,8 +437,7 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
         force = explicit_force(x, v, p_old, system, pairs, ps.rho)
         v_tilde = jnp.where(fluid, v + dt * force / particles.mass[:, None], v)
 
-        diagonal = jnp.where(ps.constrained, ps.restrict(_diagonal(x, system, pairs, ps.weight, ps.inv_mass, dt))
-                             + ps.compliance, 0.0)
+        diagonal = ps.jacobi_diagonal()
         # P^{n+1/2} = 0 on unknowns without a constraint (free surface): a Dirichlet value
         known = jnp.where(ps.unknown & ~ps.constrained, -p_old, 0.0)
         # no Dirichlet value anywhere (periodic box, closed cavity): the pressure's constant is free
@@ -457,17 +466,18 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
                 delta, info = solve(-resid)
                 dp = dp + delta
         dp = ps.expand(dp)
-        p_new = ps.expand(p_old) + dp
         # fix the free constant of pressure where nothing else does (periodic, no free surface)
         vol = particles.mass / ps.rho
-        mean = jnp.sum(vol * p_new) / jnp.sum(vol)
-        p_new = jnp.where(no_dirichlet, p_new - mean, p_new)
+
+        def fix_constant(p):
+            return jnp.where(no_dirichlet, p - jnp.sum(vol * p) / jnp.sum(vol), p)
+
+        p_new = fix_constant(ps.expand(p_old) + dp)
 
         v_new = jnp.where(fluid, v_tilde + 0.5 * dt * ps.pressure_acceleration(dp), v)
         x_new = system.space.shift(x, dt * v_new)
 
-        p_mean = ps.expand(p_old) + 0.5 * dp
-        p_mean = jnp.where(no_dirichlet, p_mean - jnp.sum(vol * p_mean) / jnp.sum(vol), p_mean)
+        p_mean = fix_constant(ps.expand(p_old) + 0.5 * dp)
         new_state = State(position=x_new, velocity=v_new, pressure=p_mean, time=state.time + dt, step=state.step + 1,
                           pressure_half=p_new)
         energy = kinetic_energy(0.5 * (v + v_new), particles) + external_energy(x, system)
