@@ -54,14 +54,14 @@ def pressure_force(pos, mass, rho, p, h, lengths):
     return -np.einsum("ab,abk->ak", coef, g)
 
 
-def morris_force(pos, vel, mass, rho, h, nu, lengths, active_pairs):
+def morris_force(pos, vel, mass, rho, h, nu, lengths, active_pairs, weight=1.0):
     dim = pos.shape[1]
     d = displacements(pos, lengths)
     r = np.linalg.norm(d, axis=-1)
     dwdr = cubic_spline_dwdr(r, h, dim)
     c = mass[:, None] * mass[None, :] * nu * (rho[:, None] + rho[None, :]) / (rho[:, None] * rho[None, :]) * (
         -r * dwdr) / (r**2 + 0.01 * h**2)
-    c = np.where(active_pairs, c, 0.0)
+    c = np.where(active_pairs, c * weight, 0.0)
     v_ab = vel[:, None, :] - vel[None, :, :]
     return -np.einsum("ab,abk->ak", c, v_ab)
 

@@ -35,12 +35,13 @@ __all__ = ["PairGeometry", "pair_geometry", "summation_density", "density_rate"]
 
 
 class PairGeometry(eqx.Module):
-    """Per-pair displacement x_i - x_j, distance and support mask."""
+    """Per-pair displacement x_i - x_j, distance and support mask (and the positions they came from)."""
 
     pairs: Pairs
     dx: jax.Array
     r: jax.Array
     mask: jax.Array
+    position: jax.Array
 
 
 def pair_geometry(position: jax.Array, pairs: Pairs, space: Space, kernel: Kernel, h) -> PairGeometry:
@@ -51,7 +52,7 @@ def pair_geometry(position: jax.Array, pairs: Pairs, space: Space, kernel: Kerne
     dx = flat.reshape(xi.shape)
     r = safe_norm(dx)
     mask = pairs.valid & (r < kernel.support * h)
-    return PairGeometry(pairs=pairs, dx=dx, r=r, mask=mask)
+    return PairGeometry(pairs=pairs, dx=dx, r=r, mask=mask, position=position)
 
 
 def density_from_geometry(geom: PairGeometry, mass, kernel: Kernel, h, offset=None) -> jax.Array:

@@ -181,10 +181,49 @@ class MorrisViscosity(Dissipation):
     whose velocity gradient is Morris's force
     :math:`-\partial R/\partial \mathbf{v}_a = -\sum_b c_{ab}\mathbf{v}_{ab}`.
     ``no_slip=False`` drops the fluid-wall pairs (free-slip walls).
+
+    No-slip walls (Morris et al. 1997, sec. 3.3): a wall particle B seen from fluid particle A
+    takes the velocity that extrapolates A's velocity (relative to the wall) to zero at the wall
+    surface, :math:`\mathbf{v}_B = \mathbf{v}_w - (d_B/d_A)(\mathbf{v}_A - \mathbf{v}_w)`, so that
+    :math:`\mathbf{v}_{AB} = \beta_{AB}(\mathbf{v}_A - \mathbf{v}_w)` with
+    :math:`\beta_{AB} = \min(\beta_{max}, 1 + d_B/d_A)`, :math:`d` the distances to the wall
+    surface. The fluid particle's force :math:`-\sum_B c_{AB}\beta_{AB}(\mathbf{v}_A - \mathbf{v}_w)`
+    is the velocity gradient of R with :math:`c_{AB}` weighted by :math:`\beta_{AB}` (walls are not
+    integrated, so their share does not matter): R stays quadratic in v. Without it the fluid
+    sticks to the wall particles' own positions, half a spacing inside the wall: a Poiseuille
+    channel then flows as if it were one spacing wider (about 10 % fast at 20 particles across).
+    ``wall_box = (lower, upper)`` is the fluid region whose faces (along ``bounded`` axes) are
+    the wall surfaces; ``None`` keeps the wall particles' own velocity.
     """
 
     viscosity: jax.Array = 0.0
     no_slip: bool = eqx.field(static=True, default=True)
+    wall_box: tuple | None = None
+    bounded: tuple | None = eqx.field(static=True, default=None)
+    beta_max: float = eqx.field(static=True, default=1.5)
+
+    def wall_factor(self, geom, fi, fj):
+        r""":math:`\beta_{AB}` per pair (1 for fluid-fluid and wall-wall pairs)."""
+        pairs = geom.pairs
+        lower, upper = self.wall_box
+        x_i, x_j = pairs.of_i(geom.position), pairs.of_j(geom.position)
+        x_f = jnp.where(fi[..., None], x_i, x_j)  # the fluid particle of a mixed pair
+        x_w = jnp.where(fi[..., None], x_j, x_i)
+        lo = jnp.asarray(lower, x_f.dtype)
+        hi = jnp.asarray(upper, x_f.dtype)
+        lo = lo.reshape((1,) * (x_f.ndim - 1) + lo.shape)
+        hi = hi.reshape((1,) * (x_f.ndim - 1) + hi.shape)
+        bounded = jnp.asarray(self.bounded, bool).reshape((1,) * (x_f.ndim - 1) + (len(self.bounded),))
+        # the wall face the wall particle lies beyond: the largest outward distance over bounded faces
+        # faces ordered (lower faces by axis, then upper faces); a tie (a corner) takes the first
+        out = jnp.concatenate([jnp.where(bounded, lo - x_w, -jnp.inf), jnp.where(bounded, x_w - hi, -jnp.inf)], -1)
+        inside = jnp.concatenate([x_f - lo, hi - x_f], -1)
+        face = jnp.argmax(out, axis=-1)
+        d_w = jnp.take_along_axis(out, face[..., None], axis=-1)[..., 0]
+        d_f = jnp.take_along_axis(inside, face[..., None], axis=-1)[..., 0]
+        ratio = jnp.maximum(d_w, 0.0) / jnp.where(d_f > 0, d_f, 1.0)
+        beta = jnp.where(d_f > 0, jnp.minimum(self.beta_max, 1.0 + ratio), self.beta_max)
+        return jnp.where(fi != fj, beta, 1.0)
 
     def __call__(self, geom, velocity, rho, particles, model):
         pairs, v_ab, dwdr, mm, fi, fj, eta2 = _pair_terms(geom, velocity, particles, model)
@@ -192,7 +231,10 @@ class MorrisViscosity(Dissipation):
         active = geom.mask & (fi | fj)
         if not self.no_slip:
             active = active & fi & fj
-        c = mm * self.viscosity * (rho_i + rho_j) / (rho_i * rho_j) * (-geom.r * dwdr) / (geom.r**2 + eta2)
+        c_wall = 1.0
+        if self.no_slip and self.wall_box is not None:
+            c_wall = self.wall_factor(geom, fi, fj)
+        c = mm * self.viscosity * (rho_i + rho_j) / (rho_i * rho_j) * (-geom.r * dwdr) / (geom.r**2 + eta2) * c_wall
         return 0.25 * jnp.sum(jnp.where(active, c * jnp.sum(v_ab * v_ab, axis=-1), 0.0))
 
 

@@ -500,7 +500,11 @@ def build_from_particles(scene: Scene, fluid_position, fluid_velocity, wall_posi
                                      bulk_modulus=jnp.asarray(scene.rest_density * c * c, dtype))
     dissipation = []
     if scene.viscosity > 0:
-        dissipation.append(MorrisViscosity(viscosity=jnp.asarray(scene.viscosity, dtype), no_slip=scene.no_slip))
+        walls_present = scene.walls != "none"
+        dissipation.append(MorrisViscosity(
+            viscosity=jnp.asarray(scene.viscosity, dtype), no_slip=scene.no_slip,
+            wall_box=(jnp.asarray(scene.lower, dtype), jnp.asarray(scene.upper, dtype)) if walls_present else None,
+            bounded=tuple(not p for p in scene.periodic) if walls_present else None))
     if scene.artificial_viscosity > 0:
         dissipation.append(ArtificialViscosity(alpha=jnp.asarray(scene.artificial_viscosity, dtype),
                                                sound_speed=jnp.asarray(c, dtype)))
