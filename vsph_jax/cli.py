@@ -5,11 +5,18 @@ or a TOML file) and writes frames (.npz and .vtu), ``summary.json`` and a PNG of
 final state. Heavy imports (jax, jax-md) happen only inside the commands, so
 ``vsph --help`` answers at once. Bad input prints one line naming the field and
 value and exits with status 2 (``--debug`` shows the traceback); a run that fails
-writes its last good state and the reason to ``summary.json`` and exits with 3.
+writes its last good state (``frames/last_good.npz`` and ``last_good_checkpoint.npz``)
+and the reason to ``summary.json`` (``status = "failed"``) and exits with 3.
+
+``--checkpoint-every N`` writes ``checkpoint.npz`` in the output folder every N chunks
+(a chunk is ``summary["chunk_steps"]`` steps, at most 400, a whole fraction of a frame
+interval); ``vsph run --resume DIR`` continues from it with the checkpoint's scene and
+options, and refuses a SCENE or option that differs from the checkpoint's.
 """
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 
 SCENE_LINES = None  # filled lazily from vsph_jax.scenes
@@ -21,20 +28,29 @@ def _parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     sub.add_parser("list", help="list the scenes")
     run = sub.add_parser("run", help="run a scene")
-    run.add_argument("scene", help="a preset name (see 'vsph list') or a scene .toml file")
-    run.add_argument("--method", default="wcsph", choices=["wcsph", "isph"],
-                     help="wcsph: explicit weakly compressible (eq. 10); isph: the projection")
+    run.add_argument("scene", nargs="?", default=None,
+                     help="a preset name (see 'vsph list') or a scene .toml file (optional with --resume)")
+    run.add_argument("--method", default=None, choices=["wcsph", "isph"],
+                     help="wcsph (default): explicit weakly compressible (eq. 10); isph: the projection")
     run.add_argument("--dx", type=float, help="particle spacing (m)")
     run.add_argument("--t-end", type=float, help="end time (s)")
-    run.add_argument("--out", default=None, help="output folder (default runs/SCENE)")
+    run.add_argument("--out", default=None, help="output folder (default runs/SCENE, or the --resume folder)")
     run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                      help="override a scene field, e.g. --set viscosity=0.02 (repeatable)")
-    run.add_argument("--dtype", default="float32", choices=["float32", "float64"])
+    run.add_argument("--dtype", default=None, choices=["float32", "float64"], help="default float32")
     run.add_argument("--frame-interval", type=float, help="time between frames (s)")
-    run.add_argument("--neighbor-format", default="sparse", choices=["dense", "sparse"],
-                     help="jax-md neighbour-list format (sparse measured faster for the explicit step)")
+    run.add_argument("--neighbor-format", default=None, choices=["dense", "sparse"],
+                     help="jax-md neighbour-list format (default sparse, measured faster for the explicit step)")
     run.add_argument("--no-vtk", action="store_true", help="write .npz frames only")
     run.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    run.add_argument("--checkpoint-every", type=int, default=None, metavar="N",
+                     help="write OUT/checkpoint.npz every N chunks (a chunk is at most 400 steps)")
+    run.add_argument("--resume", default=None, metavar="DIR",
+                     help="continue the run whose checkpoint.npz is in DIR (same outputs as an uninterrupted run)")
+    run.add_argument("--density-tolerance", type=float, default=None, metavar="X",
+                     help="fail when the fluid's max rho/rho0 - 1 exceeds X (default 0.15 wcsph, 0.05 isph)")
+    run.add_argument("--adaptive", action="store_const", const=True, default=None,
+                     help="isph: on a fault, redo the chunk with dt halved (up to 4 times)")
     return p
 
 
@@ -80,69 +96,137 @@ def _parse_sets(items):
     return out
 
 
-def _run(args) -> int:
+def _check_options(args) -> None:
+    """Options that are not scene fields; one-line errors before any heavy import."""
+    if args.checkpoint_every is not None and args.checkpoint_every < 1:
+        raise ValueError(f"--checkpoint-every={args.checkpoint_every} is invalid; expected an integer >= 1 (chunks)")
+    tol = args.density_tolerance
+    if tol is not None and (math.isnan(tol) or not tol > 0):
+        raise ValueError(f"--density-tolerance={tol} is invalid; expected a number > 0 (inf: off)")
+    if args.adaptive and args.method == "wcsph":
+        raise ValueError("--adaptive is for the projection (--method isph), not --method wcsph")
+    if args.scene is None and args.resume is None:
+        raise ValueError("run: a SCENE (preset name or .toml file) is required unless --resume DIR is given")
+
+
+def _requested_scene(args):
+    """The scene the command line asks for, or ``None`` (resume with nothing to compare)."""
     import os
-    from pathlib import Path
 
-    overrides = _parse_sets(args.set)
-    if args.dx is not None:
-        overrides["dx"] = args.dx
-    if args.t_end is not None:
-        overrides["t_end"] = args.t_end
-    if args.frame_interval is not None:
-        overrides["frame_interval"] = args.frame_interval
-
-    # validation before any heavy import or work
-    from . import io as vio
     from .scenes import apply_overrides, load_toml, preset
 
+    overrides = _parse_sets(args.set)
+    for key, value in (("dx", args.dx), ("t_end", args.t_end), ("frame_interval", args.frame_interval)):
+        if value is not None:
+            overrides[key] = value
+    if args.scene is None:
+        return None, overrides
     if args.scene.endswith(".toml") or os.path.sep in args.scene:
         scene = load_toml(args.scene)
     else:
         scene = preset(args.scene)
-    scene = apply_overrides(scene, overrides)
-    out = vio.check_output_dir(args.out or Path("runs") / scene.name)
+    return apply_overrides(scene, overrides), overrides
+
+
+def _run(args) -> int:
+    import logging
+    from pathlib import Path
+
+    _check_options(args)
+    # validation before any heavy import or work
+    from . import io as vio
+    from .checkpoint import CHECKPOINT_NAME, CheckpointError, load_checkpoint, save_checkpoint
+    from .scenes import apply_overrides, scene_from_dict, scene_to_dict
+
+    scene, overrides = _requested_scene(args)
+    ckpt = None
+    options = {"method": args.method, "dtype": args.dtype, "neighbor_format": args.neighbor_format,
+               "density_tolerance": args.density_tolerance, "adaptive": args.adaptive}
+    defaults = {"method": "wcsph", "dtype": "float32", "neighbor_format": "sparse", "density_tolerance": None,
+                "adaptive": False}
+    checkpoint_every = args.checkpoint_every
+    if args.resume is not None:
+        ckpt = load_checkpoint(args.resume)
+        where = f"checkpoint in {args.resume!r}"
+        saved = scene_from_dict(ckpt.config["scene"], source=where)
+        if scene is None:
+            scene = apply_overrides(saved, overrides)
+        try:
+            if scene_to_dict(scene) != scene_to_dict(saved):
+                ckpt.check_matches(dict(ckpt.config, scene=scene_to_dict(scene)), source=where)
+            for key in options:
+                if options[key] is None:
+                    options[key] = ckpt.config[key]
+                elif options[key] != ckpt.config[key]:
+                    raise CheckpointError(f"{where} is for another run: {key}={ckpt.config[key]!r} there, "
+                                          f"{key}={options[key]!r} here")
+        except CheckpointError as err:
+            raise ValueError(f"{err}; refusing to resume") from None
+        if checkpoint_every is None:
+            checkpoint_every = ckpt.progress.get("checkpoint_every")
+    options = {k: defaults[k] if v is None else v for k, v in options.items()}
+    if options["adaptive"] and options["method"] != "isph":
+        raise ValueError("--adaptive is for the projection (--method isph), not --method wcsph")
+    out = vio.check_output_dir(args.out or args.resume or Path("runs") / scene.name)
 
     import jax
 
-    if args.dtype == "float64":
+    if options["dtype"] == "float64":
         jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
 
-    from .driver import SimulationError, frame_data, simulate
+    from .driver import SimulationError, simulate
     from .plot import plot_frame
     from .scenes import build
 
-    dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
-    setup = build(scene, dtype=dtype, method=args.method)
+    logger = logging.getLogger("vsph_jax")
+    if not logger.handlers:
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter("vsph: warning: %(message)s"))
+        logger.addHandler(handler)
+        logger.propagate = False
+
+    method = options["method"]
+    dtype = jnp.float64 if options["dtype"] == "float64" else jnp.float32
+    setup = build(scene, dtype=dtype, method=method)
+    start = "" if ckpt is None else f", resuming from step {int(ckpt.state['step'])}, t = {float(ckpt.state['time']):.6g} s"
     print(f"vsph: {scene.name}: {setup.n_fluid} fluid + {setup.n_wall} wall particles, "
-          f"method {args.method}, dt <= {setup.dt:.3g} s, to t = {scene.t_end} s -> {out}", file=sys.stderr)
+          f"method {method}, dt <= {setup.dt:.3g} s, to t = {scene.t_end} s -> {out}{start}", file=sys.stderr)
     last = {}
 
     def on_frame(i, frame):
         vio.write_frame(out, i, frame, vtk=not args.no_vtk)
         last["frame"] = frame
 
+    def on_checkpoint(checkpoint):
+        save_checkpoint(Path(out) / CHECKPOINT_NAME, checkpoint)
+
     try:
-        result = simulate(setup, method=args.method, neighbor_format=args.neighbor_format,
-                          on_frame=on_frame, progress=not args.no_progress)
+        result = simulate(setup, method=method, neighbor_format=options["neighbor_format"], on_frame=on_frame,
+                          progress=not args.no_progress, density_tolerance=options["density_tolerance"],
+                          adaptive=options["adaptive"], checkpoint_every=checkpoint_every,
+                          on_checkpoint=on_checkpoint, resume=ckpt)
+    except CheckpointError as err:
+        raise ValueError(f"{err}; refusing to resume") from None
     except SimulationError as err:
-        summary = {"scene": scene.name, "method": args.method, "status": "failed", "reason": err.reason,
-                   "step": err.step, "time": err.time, "particle": err.particle}
-        if err.last_good_state is not None:
-            frame = {k: v for k, v in last.get("frame", {}).items()}
-            frame.update(position=err.last_good_state.position, velocity=err.last_good_state.velocity,
-                         time=err.last_good_state.time)
-            if "kind" in frame:
-                vio.write_frame(out, 99999, frame, vtk=False)
+        summary = dict(err.summary or {"scene": scene.name, "method": method})
+        summary.update(status="failed", reason=err.reason, step=err.step, time=err.time, particle=err.particle,
+                       value=err.value, dtype=options["dtype"], output=str(out))
+        if err.last_good_frame is not None:
+            vio.write_frame(out, "last_good", err.last_good_frame, vtk=False)
+            summary["last_good"] = {"frame": "frames/last_good.npz", "time": float(err.last_good_frame["time"])}
+        if err.checkpoint is not None:
+            save_checkpoint(Path(out) / "last_good_checkpoint.npz", err.checkpoint)
+            summary.setdefault("last_good", {})["checkpoint"] = "last_good_checkpoint.npz"
         vio.write_summary(out, summary)
         print(f"vsph: run failed: {err}; last good state and summary written to {out}", file=sys.stderr)
         return 3
     summary = dict(result.summary)
-    summary["dtype"] = args.dtype
+    summary["dtype"] = options["dtype"]
     summary["output"] = str(out)
     vio.write_summary(out, summary)
-    plot_frame(last["frame"], Path(out) / "final.png", title=scene.name)
+    if "frame" in last:
+        plot_frame(last["frame"], Path(out) / "final.png", title=scene.name)
     print(f"vsph: done: {summary['steps']} steps in {summary['wall_time_s']:.1f} s "
           f"(compile {summary['compile_time_s']:.1f} s); outputs in {out}", file=sys.stderr)
     return 0

@@ -1,8 +1,18 @@
 r"""Run diagnostics returned as values from the jitted step, and time-step limits.
 
 Contract: :func:`step_stats` is called inside ``jit`` and returns a
-:class:`StepStats` of scalars; nothing here raises. The driver reduces the stats of
-a chunk of steps and turns a failed check into a Python error outside ``jit``.
+:class:`StepStats` of scalars; nothing here raises. :class:`FaultCheck` turns a step's
+state and stats into a :class:`Fault` (a code and the particle), also inside ``jit``.
+The driver reduces the stats of a chunk of steps and turns a fault into a Python error
+outside ``jit``.
+
+Faults, in the order they are reported when a step has several (:data:`FAULTS`):
+non-finite position or velocity; a particle outside the domain (beyond the outer face
+of the walls or the head room); a fluid particle that crossed a wall (beyond the
+centres of a wall's first particle layer, half a spacing outside the fluid domain); the
+pressure solve not converging; the density error beyond its tolerance. The density error
+is the fluid's largest compression :math:`\max_i(\rho_i/\rho_0 - 1)`: expansion is not
+a fault, since next to a free surface the summation density is low by construction.
 
 Time step (:func:`time_step_limits`), with h the smoothing length, c the sound speed,
 U a reference flow speed, nu the kinematic viscosity and g the body acceleration:
@@ -28,7 +38,17 @@ import jax.numpy as jnp
 from .lagrangian import System
 from .particles import State
 
-__all__ = ["StepStats", "step_stats", "time_step_limits", "reduce_stats"]
+__all__ = ["StepStats", "step_stats", "time_step_limits", "reduce_stats", "FaultCheck", "Fault", "FAULTS",
+           "DENSITY_TOLERANCE"]
+
+#: fault codes (index + 1) and their reasons, in the order of precedence
+FAULTS = ("non-finite position or velocity", "particle left the domain", "fluid particle crossed a wall",
+          "pressure solve did not converge", "density error beyond its tolerance")
+
+#: default tolerance on the density error max(rho/rho0 - 1) per method. WCSPH with c = 10 U
+#: aims at ~1 % but its impacts peak higher (8 % in the dam break at dx = a/10); the
+#: projection holds the density rate to zero and drifts slowly (2 % in the same run).
+DENSITY_TOLERANCE = {"wcsph": 0.15, "isph": 0.05}
 
 
 class StepStats(eqx.Module):
@@ -45,18 +65,24 @@ class StepStats(eqx.Module):
     solver_residual: jax.Array
     solver_failed: jax.Array
     free_surface: jax.Array
+    fault_particle: jax.Array
+    compressed_particle: jax.Array
 
 
 def step_stats(state: State, rho, system: System, energy, overflow, solver_residual=None, solver_failed=None,
                free_surface=None) -> StepStats:
     """Per-step scalars. ``volume`` is the fluid volume sum m/rho at x_n; the solver fields
-    are NaN / False for the explicit scheme."""
+    are NaN / False for the explicit scheme. ``fault_particle`` is the first particle whose
+    new position or velocity is non-finite, else the first outside the domain, else 0;
+    ``compressed_particle`` is the fluid particle of ``max_compression``."""
     fluid = system.particles.fluid
     speed = jnp.sqrt(jnp.sum(state.velocity**2, axis=-1))
     rho0 = system.model.rest_density
     compression = jnp.where(fluid, rho / rho0 - 1.0, -jnp.inf)
-    finite = jnp.all(jnp.isfinite(state.position)) & jnp.all(jnp.isfinite(state.velocity))
+    finite_i = jnp.all(jnp.isfinite(state.position), axis=-1) & jnp.all(jnp.isfinite(state.velocity), axis=-1)
+    finite = jnp.all(finite_i)
     inside = system.space.inside(state.position)
+    fault_particle = jnp.where(finite, jnp.argmax(~inside), jnp.argmax(~finite_i))
     return StepStats(
         time=state.time,
         max_speed=jnp.max(jnp.where(fluid, speed, 0.0)),
@@ -69,7 +95,52 @@ def step_stats(state: State, rho, system: System, energy, overflow, solver_resid
         solver_residual=jnp.asarray(jnp.nan if solver_residual is None else solver_residual, rho.dtype),
         solver_failed=jnp.asarray(False if solver_failed is None else solver_failed),
         free_surface=jnp.asarray(0 if free_surface is None else free_surface, jnp.int32),
+        fault_particle=fault_particle.astype(jnp.int32),
+        compressed_particle=jnp.argmax(compression).astype(jnp.int32),
     )
+
+
+class Fault(eqx.Module):
+    """One step's verdict: ``code`` 0 (none) or 1 + an index of :data:`FAULTS`, the
+    ``particle`` concerned (-1 for the pressure solve) and the offending ``value`` (the
+    density error, the relative residual, or NaN)."""
+
+    code: jax.Array
+    particle: jax.Array
+    value: jax.Array
+
+
+class FaultCheck(eqx.Module):
+    """The checks of :data:`FAULTS` that need more than the step's own statistics.
+
+    Attributes:
+        density_tolerance: largest allowed max(rho/rho0 - 1) of the fluid (``inf``: off).
+        wall_lower, wall_upper: (d,) a fluid particle below ``wall_lower`` or above
+            ``wall_upper`` along any axis has crossed a wall; ``-inf``/``inf`` where there is
+            no wall (periodic axes, an open top). See :meth:`vsph_jax.scenes.Setup.wall_bounds`.
+    """
+
+    density_tolerance: jax.Array
+    wall_lower: jax.Array
+    wall_upper: jax.Array
+
+    def __call__(self, state: State, stats: StepStats, system: System) -> Fault:
+        """The fault of one step (after it); jittable, never raises."""
+        fluid = system.particles.fluid
+        x = state.position
+        lower = self.wall_lower.astype(x.dtype).reshape((1, -1))
+        upper = self.wall_upper.astype(x.dtype).reshape((1, -1))
+        crossed_i = fluid & jnp.any((x < lower) | (x > upper), axis=-1)
+        dense = stats.max_compression > self.density_tolerance
+        flags = jnp.stack([stats.nonfinite, stats.escaped, jnp.any(crossed_i), stats.solver_failed, dense])
+        code = jnp.where(jnp.any(flags), jnp.argmax(flags) + 1, 0).astype(jnp.int32)
+        particle = jnp.select([code == 1, code == 2, code == 3, code == 4, code == 5],
+                              [stats.fault_particle, stats.fault_particle, jnp.argmax(crossed_i).astype(jnp.int32),
+                               jnp.asarray(-1, jnp.int32), stats.compressed_particle], jnp.asarray(-1, jnp.int32))
+        nan = jnp.asarray(jnp.nan, stats.max_compression.dtype)
+        value = jnp.select([code == 4, code == 5], [stats.solver_residual.astype(nan.dtype), stats.max_compression],
+                           nan)
+        return Fault(code=code, particle=particle, value=value)
 
 
 def reduce_stats(stats: StepStats) -> dict:

@@ -1,20 +1,35 @@
-r"""The run driver: chunks of jitted steps, neighbour-list overflow, faults, frames.
+r"""The run driver: chunks of jitted steps, neighbour-list overflow, faults, frames, checkpoints.
 
 Contract:
     * A run is a sequence of equal chunks of ``lax.scan`` steps. After every chunk the
-      stacked :class:`~vsph_jax.diagnostics.StepStats` are checked on the host.
+      stacked :class:`~vsph_jax.diagnostics.StepStats` and
+      :class:`~vsph_jax.diagnostics.Fault` values are checked on the host.
     * Neighbour-list overflow (``did_buffer_overflow``) is never ignored: the list is
       reallocated from the chunk's *initial* positions with more capacity and the chunk
       is redone from its initial state, so the result equals a run that was allocated
-      large from the start (``tests/test_explicit.py``).
-    * Non-finite values and particles leaving the domain raise :class:`SimulationError`
-      with the step, time and particle; the last good state is attached to the error
-      (and written by the CLI before it exits).
+      large from the start (``tests/test_explicit.py``). Each reallocation is logged (logger
+      ``vsph_jax``, level WARNING) and counted in the summary; a chunk that still
+      overflows after :data:`MAX_REALLOCATIONS` fails the run.
+    * Faults (:data:`~vsph_jax.diagnostics.FAULTS`: non-finite values, a particle outside
+      the domain, a fluid particle across a wall, the pressure solve not converging, the
+      density error beyond ``density_tolerance``) raise :class:`SimulationError` with the
+      step, time, particle and value; the state at the start of the failing chunk (the last
+      good state), its frame, a checkpoint of it and the summary so far are attached (the
+      CLI writes them before it exits).
+    * With ``adaptive=True`` (projection only) a chunk with a fault is redone from its
+      initial state as two chunks of half the time step, then four of a quarter, up to
+      ``max_halvings`` times; every chunk starts again from the planned dt, so chunk ends,
+      frames and ``t_end`` stay where the plan put them. Retries are counted in the summary.
     * The time step is adjusted down so that a whole number of equal chunks reaches
       ``t_end`` and every frame interval, so a run compiles its chunk once.
+    * Every ``checkpoint_every`` chunks ``on_checkpoint`` receives a
+      :class:`~vsph_jax.checkpoint.Checkpoint`; ``simulate(..., resume=checkpoint)``
+      continues it with the saved plan and neighbour list, bit for bit.
 """
 from __future__ import annotations
 
+import dataclasses
+import logging
 import math
 import time as _time
 from dataclasses import dataclass, field
@@ -23,30 +38,49 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .diagnostics import reduce_stats
+from . import __version__
+from .checkpoint import Checkpoint, CheckpointError
+from .diagnostics import DENSITY_TOLERANCE, FAULTS, FaultCheck, reduce_stats
 from .explicit import central_difference
 from .lagrangian import System, density, pressure
-from .neighbors import NeighborSearch, format_of, neighbor_search, pairs_of
+from .neighbors import NeighborSearch, format_of, neighbor_search, pairs_of, restore, snapshot
 from .particles import State
-from .scenes import Setup
+from .scenes import Setup, scene_to_dict
 
-__all__ = ["SimulationError", "RunResult", "simulate", "plan_steps", "METHODS"]
+__all__ = ["SimulationError", "RunResult", "simulate", "plan_steps", "METHODS", "run_config"]
 
 METHODS = ("wcsph", "isph")
 MAX_REALLOCATIONS = 4  # per chunk; jax-md's extra capacity also grows the cell list, so unbounded growth can exhaust memory
+log = logging.getLogger("vsph_jax")
 
 
 class SimulationError(RuntimeError):
-    """A run failed; ``reason``, ``step``, ``time``, ``particle`` and ``last_good_state`` say how."""
+    """A run failed.
 
-    def __init__(self, reason, step, time, particle=None, last_good_state=None, summary=None):
+    Attributes:
+        reason: what went wrong (one of :data:`~vsph_jax.diagnostics.FAULTS`, or the
+            neighbour list or the initial pressure solve).
+        step, time: the step whose statistics show the fault, and its time.
+        particle: the particle concerned, or ``None``.
+        value: the offending value (density error, solver residual), or ``None``.
+        last_good_state: the state at the start of the failing chunk.
+        last_good_frame: :func:`frame_data` of that state (``None`` before the first step).
+        checkpoint: a :class:`~vsph_jax.checkpoint.Checkpoint` of that state (or ``None``).
+        summary: the run summary up to the last good state, ``status = "failed"``.
+    """
+
+    def __init__(self, reason, step, time, particle=None, last_good_state=None, summary=None, value=None,
+                 last_good_frame=None, checkpoint=None):
         where = f" (particle {particle})" if particle is not None else ""
         super().__init__(f"{reason} at step {step}, t = {time:.6g}{where}")
         self.reason = reason
         self.step = step
         self.time = time
         self.particle = particle
+        self.value = value
         self.last_good_state = last_good_state
+        self.last_good_frame = last_good_frame
+        self.checkpoint = checkpoint
         self.summary = summary
 
 
@@ -81,29 +115,23 @@ def make_step(method: str, search: NeighborSearch, projection_options: dict | No
     raise ValueError(f"method={method!r} is not known; allowed: {METHODS}")
 
 
-def chunk_function(step_fn, n_steps: int):
-    """A jitted function running ``n_steps`` steps by ``lax.scan``; returns stacked stats."""
+def chunk_function(step_fn, n_steps: int, check: FaultCheck | None = None):
+    """A jitted ``chunk(state, nbrs, system, dt[, check])`` running ``n_steps`` steps by
+    ``lax.scan``; returns the state, the list and the stacked stats (and, given a
+    :class:`FaultCheck`, the stacked :class:`~vsph_jax.diagnostics.Fault` of every step).
+    The check is an argument, so changing its tolerance does not recompile."""
 
-    def chunk(state, nbrs, system, dt):
+    def chunk(state, nbrs, system, dt, check=None):
         def body(carry, _):
             s, nb = carry
             s, nb, stats = step_fn(s, nb, system, dt)
-            return (s, nb), stats
+            out = stats if check is None else (stats, check(s, stats, system))
+            return (s, nb), out
 
-        (state, nbrs), stats = jax.lax.scan(body, (state, nbrs), None, length=n_steps)
-        return state, nbrs, stats
+        (state, nbrs), out = jax.lax.scan(body, (state, nbrs), None, length=n_steps)
+        return state, nbrs, out
 
     return jax.jit(chunk)
-
-
-def _first_bad(state: State, system: System):
-    pos, vel = np.asarray(state.position), np.asarray(state.velocity)
-    bad = ~np.all(np.isfinite(pos), axis=-1) | ~np.all(np.isfinite(vel), axis=-1)
-    outside = ~np.asarray(system.space.inside(state.position))
-    for mask in (bad, outside):
-        if mask.any():
-            return int(np.argmax(mask))
-    return None
 
 
 def frame_data(state: State, nbrs, system: System, method: str) -> dict:
@@ -125,6 +153,32 @@ def _frame_density(position, nbrs, system):
     return density(position, system, pairs_of(nbrs))
 
 
+def run_config(setup: Setup, method: str, t_end: float, frame_interval, neighbor_format: str, max_chunk: int,
+               density_tolerance: float, adaptive: bool, max_halvings: int) -> dict:
+    """The identity of a run (JSON-compatible): what a checkpoint must match to be resumed."""
+    return {
+        "scene": scene_to_dict(setup.scene),
+        "method": method,
+        "dtype": str(np.dtype(setup.state.position.dtype)),
+        "neighbor_format": neighbor_format,
+        "t_end": float(t_end),
+        "frame_interval": None if frame_interval is None else float(frame_interval),
+        "max_chunk": int(max_chunk),
+        "density_tolerance": float(density_tolerance),
+        "adaptive": bool(adaptive),
+        "max_halvings": int(max_halvings),
+    }
+
+
+def _state_from(data: dict) -> State:
+    return State(**{k: None if v is None else jnp.asarray(v) for k, v in data.items()})
+
+
+def _host_state(state: State) -> dict:
+    return {f.name: None if getattr(state, f.name) is None else np.asarray(getattr(state, f.name))
+            for f in dataclasses.fields(state)}
+
+
 def simulate(
     setup: Setup,
     method: str = "wcsph",
@@ -138,6 +192,12 @@ def simulate(
     state: State | None = None,
     system: System | None = None,
     projection_options: dict | None = None,
+    density_tolerance: float | None = None,
+    adaptive: bool = False,
+    max_halvings: int = 4,
+    checkpoint_every: int | None = None,
+    on_checkpoint=None,
+    resume: Checkpoint | None = None,
 ) -> RunResult:
     """Run a built scene to ``t_end``.
 
@@ -153,141 +213,240 @@ def simulate(
         state, system: start from these instead of the setup's.
         projection_options: keyword arguments of :func:`vsph_jax.projection.fractional_step`
             (solver, constraint, free_surface_threshold) for ``method="isph"``.
+        density_tolerance: the largest allowed fluid compression max(rho/rho0 - 1);
+            default :data:`~vsph_jax.diagnostics.DENSITY_TOLERANCE` of the method;
+            ``math.inf`` turns the check off.
+        adaptive: projection only: on a fault, redo the chunk with dt halved, up to
+            ``max_halvings`` times (see the module docstring).
+        checkpoint_every: call ``on_checkpoint(checkpoint)`` after every this many chunks
+            (not after the last); a chunk is ``summary["chunk_steps"]`` steps.
+        resume: a :class:`~vsph_jax.checkpoint.Checkpoint` of this run to continue from;
+            its configuration must match (else :class:`~vsph_jax.checkpoint.CheckpointError`).
+
+    Raises:
+        ValueError: bad arguments (before any work).
+        CheckpointError: ``resume`` belongs to another run.
+        SimulationError: a fault or an unrecoverable neighbour-list overflow.
     """
     scene = setup.scene
+    if method not in METHODS:
+        raise ValueError(f"method={method!r} is not known; allowed: {METHODS}")
     t_end = scene.t_end if t_end is None else float(t_end)
+    if not (math.isfinite(t_end) and t_end > 0):
+        raise ValueError(f"t_end={t_end!r} is invalid; expected a finite number > 0")
     frame_interval = scene.frame_interval if frame_interval is None else frame_interval
+    if adaptive and method != "isph":
+        raise ValueError(f"adaptive=True is for the projection (method='isph'), not method={method!r}")
+    if not (isinstance(max_halvings, int) and max_halvings >= 1):
+        raise ValueError(f"max_halvings={max_halvings!r} is invalid; expected an integer >= 1")
+    if checkpoint_every is not None and (isinstance(checkpoint_every, bool) or not isinstance(checkpoint_every, int)
+                                         or checkpoint_every < 1):
+        raise ValueError(f"checkpoint_every={checkpoint_every!r} is invalid; expected an integer >= 1 (chunks)")
+    tolerance = DENSITY_TOLERANCE[method] if density_tolerance is None else density_tolerance
+    if isinstance(tolerance, bool) or not isinstance(tolerance, (int, float)) or not tolerance > 0:
+        raise ValueError(f"density_tolerance={density_tolerance!r} is invalid; expected a number > 0 (inf: off)")
+    if resume is not None and (state is not None or system is not None or nbrs is not None):
+        raise ValueError("resume restores the state and the neighbour list; do not pass state, system or nbrs")
     state = setup.state if state is None else state
     system = setup.system if system is None else system
     if nbrs is not None:
         neighbor_format = format_of(nbrs)
+    config = run_config(setup, method, t_end, frame_interval, neighbor_format, max_chunk, float(tolerance), adaptive,
+                        max_halvings)
+    if resume is not None:
+        resume.check_matches(config)
     search = neighbor_search(system.space, setup.cutoff, setup.skin, format=neighbor_format)
     if method == "isph":
         from .projection import check_model
 
         check_model(system)  # before any work
     pressure_init, step_fn = make_step(method, search, projection_options)
-    dt, chunk, chunks_per_frame, n_frames = plan_steps(t_end, setup.dt, frame_interval, max_chunk)
+    plan = plan_steps(t_end, setup.dt, frame_interval, max_chunk)
+    dt, chunk, chunks_per_frame, n_frames = plan
+    if resume is not None and list(plan) != resume.progress["plan"]:
+        raise CheckpointError(f"checkpoint's chunk plan {resume.progress['plan']} differs from this run's {list(plan)}")
     chunk_fn = chunk_function(step_fn, chunk)
-    dt_arr = jnp.asarray(dt, state.position.dtype)
+    dtype = state.position.dtype
+    lower, upper = setup.wall_bounds()
+    check = FaultCheck(density_tolerance=jnp.asarray(tolerance, dtype), wall_lower=jnp.asarray(lower, dtype),
+                       wall_upper=jnp.asarray(upper, dtype))
 
     wall_start = _time.perf_counter()
-    if nbrs is None:
+    counters = {"reallocations": 0, "retries": 0, "steps": 0, "chunks": 0, "frame": 0, "max_speed": 0.0,
+                "max_compression": -math.inf, "energy_initial": None, "volume_initial": None, "checkpoints": 0}
+    history = []
+    resumed_from = None
+    if resume is not None:
+        state = _state_from(resume.state)
+        nbrs = restore(search, resume.neighbors)
+        counters.update({k: v for k, v in resume.progress["counters"].items() if k in counters})
+        history = [dict(h) for h in resume.progress["history"]]
+        resumed_from = {"step": int(state.step), "time": float(state.time), "chunk": counters["chunks"]}
+    elif nbrs is None:
         nbrs = search.allocate(state.position)
-    reallocations = 0
-    compile_time = 0.0
+    timing = {"compile": 0.0, "run": 0.0}
     if pressure_init is not None and int(state.step) == 0:
-        state, info = jax.jit(pressure_init)(state, nbrs, system, dt_arr)
+        dt0 = jnp.asarray(dt, dtype)
+        state, info = jax.jit(pressure_init)(state, nbrs, system, dt0)
         if not bool(info.converged):
             raise SimulationError(f"initial pressure solve did not converge (relative residual "
                                   f"{float(info.residual):.3g})", 0, float(state.time), last_good_state=state)
     compiled = {}
-    history = []
-    frame_index = 0
-    if on_frame is not None:
-        on_frame(frame_index, frame_data(state, nbrs, system, method))
+
+    def summary(status: str, final_nbrs) -> dict:
+        wall = _time.perf_counter() - wall_start
+        return {
+            "scene": scene.name,
+            "method": method,
+            "dimension": scene.dim,
+            "particles": {"fluid": setup.n_fluid, "wall": setup.n_wall, "total": setup.n_fluid + setup.n_wall},
+            "steps": counters["steps"],
+            "dt": dt,
+            "chunk_steps": chunk,
+            "dt_limits": setup.dt_limits,
+            "t_end": t_end,
+            "frames": counters["frame"] + 1,
+            "wall_time_s": wall,
+            "compile_time_s": timing["compile"],
+            "run_time_s": timing["run"],
+            "steps_per_s": counters["steps"] / max(timing["run"], 1e-12),
+            "neighbor": {"format": neighbor_format, "capacity": int(np.shape(final_nbrs.idx)[-1]),
+                         "reallocations": counters["reallocations"], "skin": setup.skin, "cutoff": setup.cutoff},
+            "faults": {"density_tolerance": float(tolerance), "adaptive": adaptive,
+                       "adaptive_retries": counters["retries"]},
+            "checkpoints": {"every_chunks": checkpoint_every, "written": counters["checkpoints"],
+                            "resumed_from": resumed_from},
+            "diagnostics": {
+                "max_speed": counters["max_speed"],
+                "max_compression": counters["max_compression"],
+                "energy_initial": counters["energy_initial"],
+                "energy_final": history[-1]["energy_last"] if history else None,
+                "volume_initial": counters["volume_initial"],
+                "volume_final": history[-1]["volume_last"] if history else None,
+                "solver_residual_max": max((h["solver_residual_max"] for h in history), default=None),
+            },
+            "version": __version__,
+            "status": status,
+        }
+
+    def make_checkpoint(s, nb) -> Checkpoint:
+        return Checkpoint(state=_host_state(s), neighbors=snapshot(nb), config=config,
+                          progress={"plan": list(plan), "counters": dict(counters), "history": list(history),
+                                    "checkpoint_every": checkpoint_every})
+
+    def run_chunk(s, nb, dt_arr):
+        """One chunk from (s, nb), reallocating on overflow; returns state, list, stats, faults."""
+        tries = 0
+        while True:
+            key = jax.tree_util.tree_structure(nb), tuple(np.shape(nb.idx))
+            if key not in compiled:
+                t0 = _time.perf_counter()
+                compiled[key] = chunk_fn.lower(s, nb, system, dt_arr, check).compile()
+                timing["compile"] += _time.perf_counter() - t0
+            t0 = _time.perf_counter()
+            new_s, new_nb, (stats, faults) = compiled[key](s, nb, system, dt_arr, check)
+            jax.block_until_ready(new_s.position)
+            timing["run"] += _time.perf_counter() - t0
+            if not bool(jnp.any(stats.overflow)):
+                return new_s, new_nb, stats, faults
+            counters["reallocations"] += 1
+            tries += 1
+            capacity = int(np.shape(nb.idx)[-1])
+            if tries > MAX_REALLOCATIONS:
+                raise SimulationError(
+                    f"neighbour list still overflows after {MAX_REALLOCATIONS} reallocations of the same chunk "
+                    f"(capacity {capacity})", int(s.step), float(s.time), last_good_state=s)
+            grow = tries * max(4, capacity // 4)
+            nb = search.allocate(s.position, extra_capacity=grow)
+            log.warning("neighbour list overflowed in the chunk from step %d (t = %.6g); reallocated "
+                        "(capacity %d -> %d) and redid the chunk", int(s.step), float(s.time), capacity,
+                        int(np.shape(nb.idx)[-1]))
+
+    def first_fault(stats, faults):
+        codes = np.asarray(faults.code)
+        if not codes.any():
+            return None
+        i = int(np.argmax(codes != 0))
+        code = int(codes[i])
+        particle = int(np.asarray(faults.particle)[i])
+        value = float(np.asarray(faults.value)[i])
+        reason = FAULTS[code - 1]
+        if code == 4:
+            reason += f" (relative residual {value:.3g})"
+        elif code == 5:
+            reason += f" (max rho/rho0 - 1 = {value:.3g} > {tolerance:.3g})"
+        return {"reason": reason, "index": i, "time": float(np.asarray(stats.time)[i]),
+                "particle": None if particle < 0 else particle, "value": None if math.isnan(value) else value}
+
+    def advance(s, nb):
+        """One planned chunk, with the adaptive retries; returns state, list, stats, halvings."""
+        level = 0
+        while True:
+            n_sub = 2**level
+            dt_arr = jnp.asarray(dt / n_sub, dtype)
+            cur_s, cur_nb, all_stats, fault, done = s, nb, [], None, 0
+            for _ in range(n_sub):
+                new_s, new_nb, stats, faults = run_chunk(cur_s, cur_nb, dt_arr)
+                fault = first_fault(stats, faults)
+                if fault is not None:
+                    fault["step"] = int(cur_s.step) + fault["index"] + 1
+                    break
+                all_stats.append(stats)
+                cur_s, cur_nb = new_s, new_nb
+                done += 1
+            if fault is None:
+                stats = all_stats[0] if n_sub == 1 else jax.tree.map(lambda *a: jnp.concatenate(a), *all_stats)
+                return cur_s, cur_nb, stats, level
+            if adaptive and level < max_halvings:
+                level += 1
+                counters["retries"] += 1
+                log.warning("%s at step %d, t = %.6g; redoing the chunk from step %d with dt = %.3g",
+                            fault["reason"], fault["step"], fault["time"], int(s.step), dt / 2**level)
+                continue
+            if adaptive:
+                fault["reason"] += f" (after {max_halvings} halvings of dt)"
+            frame = frame_data(s, nb, system, method)
+            raise SimulationError(fault["reason"], fault["step"], fault["time"], particle=fault["particle"],
+                                  value=fault["value"], last_good_state=s, last_good_frame=frame,
+                                  checkpoint=make_checkpoint(s, nb), summary=summary("failed", nb))
+
+    if on_frame is not None and resume is None:
+        on_frame(0, frame_data(state, nbrs, system, method))
     bar = None
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=t_end, unit="s", unit_scale=False, bar_format="{l_bar}{bar}| t={n:.3f}/{total:.3f} s [{elapsed}<{remaining}{postfix}]")
+        bar = tqdm(total=t_end, initial=float(state.time), unit="s", unit_scale=False,
+                   bar_format="{l_bar}{bar}| t={n:.3f}/{total:.3f} s [{elapsed}<{remaining}{postfix}]")
     total_chunks = n_frames * chunks_per_frame
-    max_speed = 0.0
-    max_compression = -math.inf
-    energy_first = None
-    volume_first = None
-    steps_done = 0
-    run_time = 0.0
     try:
-        for k in range(total_chunks):
-            retries = 0
-            while True:
-                key = jax.tree_util.tree_structure(nbrs), tuple(np.shape(nbrs.idx))
-                if key not in compiled:
-                    t0 = _time.perf_counter()
-                    compiled[key] = chunk_fn.lower(state, nbrs, system, dt_arr).compile()
-                    compile_time += _time.perf_counter() - t0
-                t0 = _time.perf_counter()
-                new_state, new_nbrs, stats = compiled[key](state, nbrs, system, dt_arr)
-                jax.block_until_ready(new_state.position)
-                run_time += _time.perf_counter() - t0
-                if not bool(jnp.any(stats.overflow)):
-                    break
-                reallocations += 1
-                retries += 1
-                if retries > MAX_REALLOCATIONS:
-                    raise SimulationError(
-                        f"neighbour list still overflows after {MAX_REALLOCATIONS} reallocations of the same chunk "
-                        f"(capacity {int(np.shape(nbrs.idx)[-1])})", int(state.step), float(state.time),
-                        last_good_state=state)
-                grow = retries * max(4, int(np.shape(nbrs.idx)[-1]) // 4)
-                nbrs = search.allocate(state.position, extra_capacity=grow)
+        for k in range(counters["chunks"], total_chunks):
+            state, nbrs, stats, level = advance(state, nbrs)
             summary_chunk = reduce_stats(stats)
-            if summary_chunk["nonfinite"] or summary_chunk["escaped"] or summary_chunk["solver_failed"]:
-                nonfinite, escaped = np.asarray(stats.nonfinite), np.asarray(stats.escaped)
-                failed = np.asarray(stats.solver_failed)
-                first = int(np.argmax(nonfinite | escaped | failed))
-                if nonfinite[first]:
-                    reason = "non-finite position or velocity"
-                elif escaped[first]:
-                    reason = "particle left the domain"
-                else:
-                    reason = (f"pressure solve did not converge (relative residual "
-                              f"{float(np.asarray(stats.solver_residual)[first]):.3g})")
-                # re-run up to the failing step to name the particle
-                bad_state = _replay(step_fn, state, nbrs, system, dt_arr, first + 1)
-                raise SimulationError(reason, int(state.step) + first + 1, float(state.time) + (first + 1) * dt,
-                                      particle=_first_bad(bad_state, system), last_good_state=state)
-            if energy_first is None:
-                energy_first = float(stats.energy[0])
-                volume_first = float(stats.volume[0])
-            state, nbrs = new_state, new_nbrs
-            steps_done += chunk
-            max_speed = max(max_speed, summary_chunk["max_speed"])
-            max_compression = max(max_compression, summary_chunk["max_compression"])
-            history.append({"time": float(state.time), **summary_chunk})
+            if counters["energy_initial"] is None:
+                counters["energy_initial"] = float(stats.energy[0])
+                counters["volume_initial"] = float(stats.volume[0])
+            counters["steps"] += chunk * 2**level
+            counters["chunks"] = k + 1
+            counters["max_speed"] = max(counters["max_speed"], summary_chunk["max_speed"])
+            counters["max_compression"] = max(counters["max_compression"], summary_chunk["max_compression"])
+            entry = {"time": float(state.time), **summary_chunk}
+            if level:
+                entry["halvings"] = level
+            history.append(entry)
             if bar is not None:
                 bar.update(float(state.time) - bar.n)
-                bar.set_postfix_str(f"{steps_done / max(run_time, 1e-9):.0f} steps/s, max|v|={summary_chunk['max_speed']:.3g}")
+                bar.set_postfix_str(f"{counters['steps'] / max(timing['run'], 1e-9):.0f} steps/s, "
+                                    f"max|v|={summary_chunk['max_speed']:.3g}")
             if (k + 1) % chunks_per_frame == 0:
-                frame_index += 1
+                counters["frame"] += 1
                 if on_frame is not None:
-                    on_frame(frame_index, frame_data(state, nbrs, system, method))
+                    on_frame(counters["frame"], frame_data(state, nbrs, system, method))
+            if checkpoint_every is not None and on_checkpoint is not None and (k + 1) % checkpoint_every == 0 \
+                    and k + 1 < total_chunks:
+                counters["checkpoints"] += 1
+                on_checkpoint(make_checkpoint(state, nbrs))
     finally:
         if bar is not None:
             bar.close()
-    wall = _time.perf_counter() - wall_start
-    summary = {
-        "scene": scene.name,
-        "method": method,
-        "dimension": scene.dim,
-        "particles": {"fluid": setup.n_fluid, "wall": setup.n_wall, "total": setup.n_fluid + setup.n_wall},
-        "steps": steps_done,
-        "dt": dt,
-        "dt_limits": setup.dt_limits,
-        "t_end": t_end,
-        "frames": frame_index + 1,
-        "wall_time_s": wall,
-        "compile_time_s": compile_time,
-        "run_time_s": run_time,
-        "steps_per_s": steps_done / max(run_time, 1e-12),
-        "neighbor": {"format": neighbor_format, "capacity": int(np.shape(nbrs.idx)[-1]),
-                     "reallocations": reallocations, "skin": setup.skin, "cutoff": setup.cutoff},
-        "diagnostics": {
-            "max_speed": max_speed,
-            "max_compression": max_compression,
-            "energy_initial": energy_first,
-            "energy_final": history[-1]["energy_last"] if history else None,
-            "volume_initial": volume_first,
-            "volume_final": history[-1]["volume_last"] if history else None,
-            "solver_residual_max": max((h["solver_residual_max"] for h in history), default=None),
-        },
-        "status": "ok",
-    }
-    return RunResult(state=state, nbrs=nbrs, summary=summary, history=history)
-
-
-def _replay(step_fn, state, nbrs, system, dt, n):
-    for _ in range(n):
-        state, nbrs, _ = jax.jit(step_fn)(state, nbrs, system, dt)
-    return state
+    return RunResult(state=state, nbrs=nbrs, summary=summary("ok", nbrs), history=history)

@@ -28,30 +28,53 @@ def check_output_dir(path) -> Path:
         probe.write_text("ok")
         probe.unlink()
     except OSError as err:
-        raise ValueError(f"output folder --out={str(path)!r} cannot be written: {err.strerror}") from None
+        raise ValueError(f"output folder --out={str(path)!r} cannot be written: {err.strerror}; "
+                         f"expected a folder that can be created and written") from None
     return path
 
 
 def atomic_write(path, write_fn) -> Path:
-    """Call ``write_fn(tmp_path)`` then rename to ``path``."""
+    """Call ``write_fn(tmp_path)``, fsync the file, rename it to ``path`` and fsync the folder.
+
+    The temporary file lives in the target folder (a rename within one file system is
+    atomic); after a crash ``path`` holds either the old or the new content, never a mix.
+    """
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp" + path.suffix, dir=path.parent)
     os.close(fd)
     try:
         write_fn(tmp)
+        with open(tmp, "rb+") as fh:
+            os.fsync(fh.fileno())
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+    _fsync_dir(path.parent)
     return path
 
 
-def write_frame(out_dir, index: int, frame: dict, vtk: bool = True) -> list[Path]:
-    """Write frame ``index`` as ``frames/frame_XXXXX.npz`` (and ``.vtu``)."""
+def _fsync_dir(folder) -> None:
+    """Make a rename durable (POSIX); a no-op where folders cannot be opened."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def write_frame(out_dir, index: int | str, frame: dict, vtk: bool = True) -> list[Path]:
+    """Write frame ``index`` as ``frames/frame_XXXXX.npz`` (and ``.vtu``); a string index
+    names the file (``"last_good"`` -> ``frames/last_good.npz``)."""
     folder = Path(out_dir) / "frames"
     folder.mkdir(parents=True, exist_ok=True)
-    stem = f"frame_{index:05d}"
+    stem = index if isinstance(index, str) else f"frame_{index:05d}"
 
     def save_npz(tmp):
         with open(tmp, "wb") as fh:

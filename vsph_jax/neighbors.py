@@ -22,6 +22,7 @@ References:
 """
 from __future__ import annotations
 
+import dataclasses
 from typing import Callable
 
 import equinox as eqx
@@ -39,6 +40,8 @@ __all__ = [
     "did_overflow",
     "format_of",
     "NeighborList",
+    "snapshot",
+    "restore",
 ]
 
 NeighborList = object  # jax_md.partition.NeighborList; jax-md is imported lazily (its import takes ~15 s)
@@ -193,6 +196,46 @@ def format_of(nbrs: NeighborList) -> str:
 def did_overflow(nbrs: NeighborList) -> jax.Array:
     """True when the list (or its cell list) ran out of capacity; never ignore this."""
     return nbrs.did_buffer_overflow
+
+
+def snapshot(nbrs: NeighborList) -> dict:
+    """The host data that rebuilds ``nbrs`` exactly with :func:`restore` (for checkpoints).
+
+    A freshly allocated list at the current positions is *not* the same list: its reference
+    position, capacity and pair order differ, so sums over pairs would differ in round-off.
+    A checkpoint keeps the arrays (``idx``, ``reference_position``, the error code) and the
+    static capacities (``max_occupancy``, ``cell_list_capacity``).
+    """
+    return {
+        "idx": np.asarray(nbrs.idx),
+        "reference_position": np.asarray(nbrs.reference_position),
+        "error_code": np.asarray(nbrs.error.code),
+        "max_occupancy": int(nbrs.max_occupancy),
+        "cell_list_capacity": None if nbrs.cell_list_capacity is None else int(nbrs.cell_list_capacity),
+        "format": format_of(nbrs),
+    }
+
+
+def restore(search: "NeighborSearch", data: dict) -> NeighborList:
+    """The list that :func:`snapshot` saved, bound to ``search``'s functions.
+
+    Raises:
+        ValueError: the snapshot's format differs from ``search``'s.
+    """
+    partition, _ = _jax_md()
+    if data["format"] != search.format:
+        raise ValueError(f"neighbor list snapshot has format={data['format']!r}, the search uses {search.format!r}")
+    reference = jnp.asarray(data["reference_position"])
+    with jax.numpy_rank_promotion("allow"):  # reference_position is already in the internal box
+        template = search._fns.allocate(reference)
+    return dataclasses.replace(
+        template,
+        idx=jnp.asarray(data["idx"]),
+        reference_position=reference,
+        error=partition.PartitionError(jnp.asarray(data["error_code"])),
+        max_occupancy=int(data["max_occupancy"]),
+        cell_list_capacity=data["cell_list_capacity"],
+    )
 
 
 class NeighborSearch(eqx.Module):

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import json
 import math
 import tomllib
 from dataclasses import dataclass, field
@@ -34,7 +35,8 @@ from .lagrangian import ArtificialViscosity, Model, MorrisViscosity, QuadraticEn
 from .neighbors import make_space
 from .particles import FLUID, WALL, Particles, State
 
-__all__ = ["Scene", "Setup", "SceneError", "PRESETS", "preset", "build", "build_from_particles", "load_toml", "apply_overrides"]
+__all__ = ["Scene", "Setup", "SceneError", "PRESETS", "preset", "build", "build_from_particles", "load_toml", "apply_overrides",
+           "scene_to_dict", "scene_from_dict"]
 
 KERNELS = {"cubic_spline": CubicSpline, "wendland_c2": WendlandC2}
 EOS = ("tait", "quadratic")
@@ -279,6 +281,23 @@ def apply_overrides(scene: Scene, overrides: dict) -> Scene:
     return dataclasses.replace(scene, **changes)
 
 
+def scene_to_dict(scene: Scene) -> dict:
+    """The scene as plain JSON-compatible values (tuples become lists)."""
+    return json.loads(json.dumps(dataclasses.asdict(scene)))
+
+
+def scene_from_dict(values: dict, source: str = "scene") -> Scene:
+    """The inverse of :func:`scene_to_dict`; unknown keys are refused."""
+    fields = {f.name for f in dataclasses.fields(Scene)}
+    unknown = sorted(set(values) - fields)
+    if unknown:
+        raise SceneError(f"{source}: unknown scene key {unknown[0]!r}")
+    out = {k: _tuplify(v) if isinstance(v, list) else v for k, v in values.items()}
+    if isinstance(out.get("periodic"), tuple):
+        out["periodic"] = tuple(bool(x) for x in out["periodic"])
+    return Scene(**out)
+
+
 def load_toml(path) -> Scene:
     """Read a scene from a TOML file: a ``[scene]`` table, optionally ``base = "preset"``."""
     try:
@@ -327,6 +346,21 @@ class Setup:
     n_fluid: int
     n_wall: int
     extras: dict = field(default_factory=dict)
+
+    def wall_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """(lower, upper), each (d,): a fluid particle beyond them has crossed a wall.
+
+        The bound is the centre line of a wall's first particle layer, half a spacing
+        outside the fluid domain; ``-inf``/``inf`` along periodic axes, above an open top
+        and everywhere for ``walls = "none"``.
+        """
+        s = self.scene
+        walled = ~np.asarray(s.periodic) & (s.walls != "none")
+        lower = np.where(walled, np.asarray(s.lower) - 0.5 * s.dx, -np.inf)
+        upper = np.where(walled, np.asarray(s.upper) + 0.5 * s.dx, np.inf)
+        if s.walls == "open_top":
+            upper[-1] = np.inf
+        return lower, upper
 
 
 def make_kernel(scene: Scene) -> Kernel:
