@@ -67,9 +67,8 @@ class Checkpoint:
     def check_matches(self, config: dict, source: str = "checkpoint") -> None:
         """Raise :class:`CheckpointError` unless ``config`` is this checkpoint's run."""
         mine, theirs = _normal(self.config), _normal(config)
-        for key in sorted(set(mine) | set(theirs)):
-            if key == "scene":
-                continue
+        first = ["method", "dtype"]
+        for key in first + sorted((set(mine) | set(theirs)) - set(first) - {"scene"}):
             if mine.get(key) != theirs.get(key):
                 raise CheckpointError(f"{source} is for another run: {key}={mine.get(key)!r} there, "
                                       f"{key}={theirs.get(key)!r} here")

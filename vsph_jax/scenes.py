@@ -42,6 +42,7 @@ KERNELS = {"cubic_spline": CubicSpline, "wendland_c2": WendlandC2}
 EOS = ("tait", "quadratic")
 WALLS = ("none", "box", "open_top")
 VELOCITY_FIELDS = ("zero", "taylor_green")
+H_FACTOR_RANGE = (1.0, 2.0)  # h/dx allowed for both kernels (support 2h)
 
 
 class SceneError(ValueError):
@@ -98,12 +99,22 @@ def _finite_number(x) -> bool:
 
 def _validate(s: Scene):
     n = s.name
-    if s.dim not in (2, 3):
-        _fail(n, "dim", s.dim, "allowed: 2 or 3")
+    if not isinstance(s.name, str) or not s.name:
+        _fail(n, "name", s.name, "expected a non-empty string")
+    if isinstance(s.dim, bool) or not isinstance(s.dim, int) or s.dim not in (2, 3):
+        _fail(n, "dim", s.dim, "allowed: 2 or 3 (an integer)")
+    for fname in ("walls", "kernel", "equation_of_state", "initial_velocity", "description"):
+        if not isinstance(getattr(s, fname), str):
+            _fail(n, fname, getattr(s, fname), "expected a string")
+    for fname in ("no_slip", "allow_tension", "hydrostatic_start", "compressible_projection"):
+        if not isinstance(getattr(s, fname), bool):
+            _fail(n, fname, getattr(s, fname), "expected true or false")
     for fname in ("lower", "upper", "periodic"):
         v = getattr(s, fname)
         if not isinstance(v, tuple) or len(v) != s.dim:
             _fail(n, fname, v, f"expected a sequence of {s.dim} entries (one per axis)")
+    if not all(isinstance(x, bool) for x in s.periodic):
+        _fail(n, "periodic", s.periodic, "expected true or false per axis")
     for fname in ("lower", "upper"):
         if not all(_finite_number(x) for x in getattr(s, fname)):
             _fail(n, fname, getattr(s, fname), "expected finite numbers")
@@ -122,8 +133,10 @@ def _validate(s: Scene):
         v = getattr(s, fname)
         if v is not None and (not _finite_number(v) or not v > 0):
             _fail(n, fname, v, "expected a finite number > 0 (or unset)")
-    if not 1.0 <= s.h_factor <= 2.0:
-        _fail(n, "h_factor", s.h_factor, "the kernels support h/dx in [1.0, 2.0]")
+    if not H_FACTOR_RANGE[0] <= s.h_factor <= H_FACTOR_RANGE[1]:
+        _fail(n, "h_factor", s.h_factor, f"the kernels support h/dx in [{H_FACTOR_RANGE[0]}, {H_FACTOR_RANGE[1]}] "
+              f"(fewer neighbours than h/dx = 1 gives are too few for the summation density, more than 2 is "
+              f"needlessly costly)")
     if s.kernel not in KERNELS:
         _fail(n, "kernel", s.kernel, f"allowed: {sorted(KERNELS)}")
     if s.equation_of_state not in EOS:
@@ -311,6 +324,8 @@ def load_toml(path) -> Scene:
         raise SceneError(f"scene file {str(path)!r}: expected a [scene] table")
     table = dict(data["scene"])
     base = table.pop("base", None)
+    if base is not None and not isinstance(base, str):
+        raise SceneError(f"scene file {str(path)!r}: base={base!r} is invalid; expected a preset name (a string)")
     if base is not None:
         return apply_overrides(preset(base), table)
     fields = {f.name for f in dataclasses.fields(Scene)}
@@ -434,6 +449,27 @@ def _wall_particles(scene: Scene, kernel: Kernel):
     return pos, vel
 
 
+def _closest_wall(fluid, wall, lower, upper, periodic, block: int = 4_000_000):
+    """(fluid index, distance, wall index) of the closest fluid-wall pair, or ``None``.
+
+    Minimum image along periodic axes; brute force in blocks of about ``block`` pairs
+    (a few seconds at most for 10^5 x 10^4 particles, run once per build).
+    """
+    if fluid.shape[0] == 0 or wall.shape[0] == 0:
+        return None
+    length = np.where(periodic, upper - lower, 1.0)
+    rows = max(1, block // wall.shape[0])
+    best = (None, np.inf, None)
+    for start in range(0, fluid.shape[0], rows):
+        d = fluid[start:start + rows, None, :] - wall[None, :, :]
+        d = np.where(periodic, d - length * np.round(d / length), d)
+        r2 = np.sum(d * d, axis=-1)
+        i, j = np.unravel_index(np.argmin(r2), r2.shape)
+        if r2[i, j] < best[1] ** 2:
+            best = (start + int(i), float(np.sqrt(r2[i, j])), int(j))
+    return best
+
+
 def build(scene: Scene, dtype=jnp.float32, method: str = "wcsph") -> Setup:
     """Build a preset or user scene: fluid from ``fluid_blocks``, walls from ``walls``.
 
@@ -494,6 +530,12 @@ def build_from_particles(scene: Scene, fluid_position, fluid_velocity, wall_posi
         bad = int(np.argmax(outside))
         _fail(scene.name, f"fluid particle {bad} position", fluid_position[bad].tolist(),
               f"must lie inside the domain lower={scene.lower}, upper={scene.upper}")
+    close = _closest_wall(fluid_position, wall_position, lower, upper, periodic)
+    if close is not None and close[1] < 0.5 * scene.dx:
+        bad, dist, wall = close
+        _fail(scene.name, f"fluid particle {bad} position", fluid_position[bad].tolist(),
+              f"overlaps wall particle {wall} at {wall_position[wall].tolist()} (distance {dist:.3g}); "
+              f"fluid and wall particles must be at least dx/2 = {0.5 * scene.dx:.3g} apart")
     layers = boundaries.wall_layers(kernel, h, scene.dx)
     thick = layers * scene.dx
     lo_sp = np.where(periodic, lower, lower - thick)
