@@ -50,7 +50,7 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--density-tolerance", type=float, default=None, metavar="X",
                      help="fail when the fluid's max rho/rho0 - 1 exceeds X (default 0.15 wcsph, 0.05 isph)")
     run.add_argument("--adaptive", action="store_const", const=True, default=None,
-                     help="isph: on a fault, redo the chunk with dt halved (up to 4 times)")
+                     help="on a fault, redo the chunk with dt halved (up to 4 times); meant for --method isph")
     return p
 
 
@@ -103,8 +103,6 @@ def _check_options(args) -> None:
     tol = args.density_tolerance
     if tol is not None and (math.isnan(tol) or not tol > 0):
         raise ValueError(f"--density-tolerance={tol} is invalid; expected a number > 0 (inf: off)")
-    if args.adaptive and args.method == "wcsph":
-        raise ValueError("--adaptive is for the projection (--method isph), not --method wcsph")
     if args.scene is None and args.resume is None:
         raise ValueError("run: a SCENE (preset name or .toml file) is required unless --resume DIR is given")
 
@@ -165,8 +163,6 @@ def _run(args) -> int:
         if checkpoint_every is None:
             checkpoint_every = ckpt.progress.get("checkpoint_every")
     options = {k: defaults[k] if v is None else v for k, v in options.items()}
-    if options["adaptive"] and options["method"] != "isph":
-        raise ValueError("--adaptive is for the projection (--method isph), not --method wcsph")
     out = vio.check_output_dir(args.out or args.resume or Path("runs") / scene.name)
 
     import jax

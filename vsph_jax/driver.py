@@ -16,7 +16,8 @@ Contract:
       step, time, particle and value; the state at the start of the failing chunk (the last
       good state), its frame, a checkpoint of it and the summary so far are attached (the
       CLI writes them before it exits).
-    * With ``adaptive=True`` (projection only) a chunk with a fault is redone from its
+    * With ``adaptive=True`` (meant for the projection, whose dt is not bound by the sound
+      speed; the explicit scheme accepts it too) a chunk with a fault is redone from its
       initial state as two chunks of half the time step, then four of a quarter, up to
       ``max_halvings`` times; every chunk starts again from the planned dt, so chunk ends,
       frames and ``t_end`` stay where the plan put them. Retries are counted in the summary.
@@ -216,8 +217,8 @@ def simulate(
         density_tolerance: the largest allowed fluid compression max(rho/rho0 - 1);
             default :data:`~vsph_jax.diagnostics.DENSITY_TOLERANCE` of the method;
             ``math.inf`` turns the check off.
-        adaptive: projection only: on a fault, redo the chunk with dt halved, up to
-            ``max_halvings`` times (see the module docstring).
+        adaptive: on a fault, redo the chunk with dt halved, up to ``max_halvings`` times
+            (see the module docstring); meant for ``method="isph"``.
         checkpoint_every: call ``on_checkpoint(checkpoint)`` after every this many chunks
             (not after the last); a chunk is ``summary["chunk_steps"]`` steps.
         resume: a :class:`~vsph_jax.checkpoint.Checkpoint` of this run to continue from;
@@ -235,8 +236,6 @@ def simulate(
     if not (math.isfinite(t_end) and t_end > 0):
         raise ValueError(f"t_end={t_end!r} is invalid; expected a finite number > 0")
     frame_interval = scene.frame_interval if frame_interval is None else frame_interval
-    if adaptive and method != "isph":
-        raise ValueError(f"adaptive=True is for the projection (method='isph'), not method={method!r}")
     if not (isinstance(max_halvings, int) and max_halvings >= 1):
         raise ValueError(f"max_halvings={max_halvings!r} is invalid; expected an integer >= 1")
     if checkpoint_every is not None and (isinstance(checkpoint_every, bool) or not isinstance(checkpoint_every, int)

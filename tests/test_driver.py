@@ -1,0 +1,130 @@
+"""The driver's faults: detected as values in the jitted step, reported with step, time and particle,
+the last good state written; the adaptive policy halves dt and keeps the chunk plan (module vsph_jax.driver)."""
+import dataclasses
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from vsph_jax import checkpoint as ck
+from vsph_jax import cli, driver, scenes
+from vsph_jax.diagnostics import FAULTS, FaultCheck
+from vsph_jax.lagrangian import density
+from vsph_jax.neighbors import neighbor_search, pairs_of
+from vsph_jax.particles import FLUID
+
+SMALL = dict(dx=0.1, t_end=0.1, frame_interval=0.05)
+
+
+@pytest.fixture(scope="module")
+def dam():
+    return scenes.build(dataclasses.replace(scenes.preset("dam_break"), **SMALL), dtype=jnp.float64)
+
+
+def test_fault_check_names_the_fault_and_the_particle(dam):
+    """One step from a doctored state, then the check: code and particle for each fault."""
+    setup = dam
+    search = neighbor_search(setup.system.space, setup.cutoff, setup.skin, format="sparse")
+    step = driver.make_step("wcsph", search)[1]
+
+    @jax.jit
+    def step_and_check(state, nbrs, dt, check):
+        new, _, stats = step(state, nbrs, setup.system, dt)
+        return new, check(new, stats, setup.system)
+
+    lower, upper = setup.wall_bounds()
+    assert lower[1] == pytest.approx(-0.05) and upper[1] == np.inf  # open top
+
+    def check(tol):
+        return FaultCheck(density_tolerance=jnp.asarray(tol), wall_lower=jnp.asarray(lower),
+                          wall_upper=jnp.asarray(upper))
+
+    nbrs = search.allocate(setup.state.position)
+    dt = jnp.asarray(setup.dt)
+
+    def run(particle=None, velocity=None, tol=0.15):
+        v = np.array(setup.state.velocity)
+        if particle is not None:
+            v[particle] = velocity
+        new, fault = step_and_check(dataclasses.replace(setup.state, velocity=jnp.asarray(v)), nbrs, dt, check(tol))
+        run.new = new
+        return int(fault.code), int(fault.particle), float(fault.value)
+
+    assert run()[0] == 0
+    code, particle, _ = run(7, (np.nan, 0.0))
+    bad = ~np.all(np.isfinite(np.asarray(run.new.velocity)), axis=-1)  # the NaN spreads to 7's neighbours
+    assert code == 1 and bad[7] and particle == int(np.argmax(bad))
+    assert run(3, (1e5, 0.0))[:2] == (2, 3)              # far beyond the tank
+    x0 = np.asarray(setup.state.position)[0]
+    assert x0[1] < 0.1 and FLUID == int(setup.system.particles.kind[0])
+    assert run(0, (0.0, -0.2 / setup.dt))[:2] == (3, 0)  # 0.2 m down: into the floor's wall layers
+    assert run(7, (np.nan, 0.0), tol=1e-4)[0] == 1        # precedence: non-finite before density
+    # density: the most compressed fluid particle of the initial state, computed here independently
+    rho = np.asarray(density(setup.state.position, setup.system, pairs_of(nbrs)))
+    fluid = np.asarray(setup.system.particles.kind) == FLUID
+    compression = np.where(fluid, rho / 1000.0 - 1.0, -np.inf)
+    code, particle, value = run(tol=0.5 * compression.max())
+    assert (code, particle) == (5, int(np.argmax(compression)))
+    assert value == pytest.approx(compression.max(), rel=1e-12)
+    assert FAULTS[code - 1].startswith("density error")
+
+
+def test_failed_run_writes_last_good_state_and_reason(tmp_path, capsys):
+    """A density tolerance the dam's impact exceeds: exit 3, summary with the reason, step, time and
+    particle, the last good frame (the start of the failing chunk) and a checkpoint of it."""
+    out = tmp_path / "fail"
+    code = cli.main(["run", "dam_break", "--dx", "0.1", "--t-end", "0.6", "--frame-interval", "0.05", "--dtype",
+                     "float64", "--density-tolerance", "0.008", "--no-progress", "--no-vtk", "--out", str(out)])
+    assert code == 3
+    assert "run failed: density error" in capsys.readouterr().err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "failed" and summary["reason"].startswith("density error beyond its tolerance")
+    assert summary["value"] > 0.008 and 0 <= summary["particle"] < summary["particles"]["fluid"]
+    dt, chunk = summary["dt"], summary["chunk_steps"]
+    assert summary["time"] == pytest.approx(summary["step"] * dt, rel=1e-9)
+    with np.load(out / "frames" / "last_good.npz") as f:
+        t_good = float(f["time"])
+        position = f["position"]
+    assert summary["step"] - chunk < round(t_good / dt) < summary["step"]  # the failing chunk's start
+    assert summary["steps"] == round(t_good / dt) > 0 and t_good == summary["last_good"]["time"]
+    good = ck.load_checkpoint(out / "last_good_checkpoint.npz")
+    np.testing.assert_array_equal(good.state["position"], position)
+
+
+def _failing_above(dt_limit):
+    """The real explicit step, whose solver flag is raised while dt > dt_limit (a test seam)."""
+    real = driver.make_step
+
+    def make_step(method, search, projection_options=None):
+        init, step = real(method, search, projection_options)
+
+        def step_fn(state, nbrs, system, dt):
+            state, nbrs, stats = step(state, nbrs, system, dt)
+            return state, nbrs, dataclasses.replace(stats, solver_failed=stats.solver_failed | (dt > dt_limit))
+
+        return init, step_fn
+
+    return make_step
+
+
+def test_adaptive_halves_dt_and_keeps_the_chunk_plan(dam, monkeypatch):
+    plan_dt = driver.plan_steps(SMALL["t_end"], dam.dt, SMALL["frame_interval"])[0]
+    monkeypatch.setattr(driver, "make_step", _failing_above(0.3 * plan_dt))
+    with pytest.raises(driver.SimulationError, match=r"did not converge .*after 1 halvings of dt"):
+        driver.simulate(dam, adaptive=True, max_halvings=1)
+    frames = []
+    result = driver.simulate(dam, adaptive=True, max_halvings=2, on_frame=lambda i, f: frames.append(f))
+    planned = round(SMALL["t_end"] / plan_dt)
+    assert result.summary["faults"]["adaptive_retries"] == 2 * 2  # two chunks, two halvings each
+    assert result.summary["steps"] == 4 * planned and result.summary["dt"] == plan_dt
+    assert [h["halvings"] for h in result.history] == [2, 2]
+    assert [float(f["time"]) for f in frames] == pytest.approx([0.0, 0.05, 0.1], abs=1e-12)
+    # the same as a plain run at a quarter of the planned dt
+    monkeypatch.undo()
+    quarter = driver.simulate(dataclasses.replace(dam, dt=plan_dt / 4))
+    assert quarter.summary["dt"] == plan_dt / 4 and quarter.summary["steps"] == result.summary["steps"]
+    np.testing.assert_allclose(np.asarray(result.state.position), np.asarray(quarter.state.position), rtol=0, atol=1e-12)
+    assert math.isclose(float(result.state.time), SMALL["t_end"], abs_tol=1e-12)
