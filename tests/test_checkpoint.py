@@ -15,6 +15,7 @@ import pytest
 from vsph_jax import checkpoint as ck
 from vsph_jax import cli, driver, scenes
 from vsph_jax.io import _jsonable
+from vsph_jax.neighbors import neighbor_search, restore, snapshot
 
 KILL_RUN = dict(dx=0.1, t_end=0.3, frame_interval=0.05)  # 6 chunks of 107 steps, ~1 s of stepping on 2 cores
 
@@ -71,7 +72,7 @@ def test_sigkill_then_resume_equals_uninterrupted_run_bit_for_bit(tmp_path, caps
 
 
 @pytest.fixture(scope="module")
-def projection_run(tmp_path_factory):
+def projection_run(tmp_path_factory):  # ~20 s on 2 cores (two compiles of the projection step), hence slow
     """An uninterrupted projection run that hands every checkpoint to a list."""
     scene = dataclasses.replace(scenes.preset("hydrostatic"), dx=0.1, t_end=0.15, frame_interval=0.05)
     setup = scenes.build(scene, dtype=jnp.float64, method="isph")
@@ -80,6 +81,7 @@ def projection_run(tmp_path_factory):
     return setup, result, saved, tmp_path_factory.mktemp("ckpt")
 
 
+@pytest.mark.slow
 def test_projection_resume_from_a_saved_file_is_bit_for_bit(projection_run):
     setup, result, saved, folder = projection_run
     assert len(saved) == result.summary["checkpoints"]["written"] == 2  # 3 chunks, none after the last
@@ -95,9 +97,22 @@ def test_projection_resume_from_a_saved_file_is_bit_for_bit(projection_run):
     assert not list(folder.glob(".*.tmp*")) and path.exists()
 
 
-def test_incompatible_checkpoints_are_refused(projection_run):
-    setup, _, saved, folder = projection_run
-    path = ck.save_checkpoint(folder / "other.npz", saved[0])
+def test_incompatible_checkpoints_are_refused(tmp_path):
+    """Refused before any work: another format version, another scene parameter, method or end time."""
+    scene = dataclasses.replace(scenes.preset("hydrostatic"), dx=0.1, t_end=0.15, frame_interval=0.05)
+    setup = scenes.build(scene, dtype=jnp.float64)
+    search = neighbor_search(setup.system.space, setup.cutoff, setup.skin, format="sparse")
+    nbrs = search.allocate(setup.state.position)
+    config = driver.run_config(setup, "wcsph", 0.15, 0.05, "sparse", 400, 0.15, False, 4)
+    plan = driver.plan_steps(0.15, setup.dt, 0.05)
+    saved = ck.Checkpoint(state=driver._host_state(setup.state), neighbors=snapshot(nbrs), config=config,
+                          progress={"plan": list(plan), "counters": {}, "history": []})
+    path = ck.save_checkpoint(tmp_path / ck.CHECKPOINT_NAME, saved)
+    loaded = ck.load_checkpoint(tmp_path)
+    assert loaded.config == json.loads(json.dumps(config))
+    np.testing.assert_array_equal(loaded.neighbors["idx"], np.asarray(nbrs.idx))
+    restored = restore(search, loaded.neighbors)
+    assert restored.max_occupancy == nbrs.max_occupancy and restored.idx.shape == nbrs.idx.shape
     with np.load(path) as f:
         arrays = {k: f[k] for k in f.files}
     meta = json.loads(str(arrays["meta"]))
@@ -108,15 +123,16 @@ def test_incompatible_checkpoints_are_refused(projection_run):
     with pytest.raises(ck.CheckpointError, match=f"format version {ck.FORMAT_VERSION + 1}"):
         ck.load_checkpoint(path)
     with pytest.raises(ck.CheckpointError, match="no checkpoint"):
-        ck.load_checkpoint(folder / "missing")
-    # another scene parameter, another method, another end time
-    other = scenes.build(dataclasses.replace(setup.scene, viscosity=0.06), dtype=jnp.float64, method="isph")
+        ck.load_checkpoint(tmp_path / "missing")
+    other = scenes.build(dataclasses.replace(scene, viscosity=0.06), dtype=jnp.float64)
     with pytest.raises(ck.CheckpointError, match="viscosity=0.05 there, viscosity=0.06 here"):
-        driver.simulate(other, method="isph", max_chunk=5, resume=saved[0])
-    with pytest.raises(ck.CheckpointError, match="method='isph' there"):
-        driver.simulate(setup, method="wcsph", max_chunk=5, resume=saved[0])
+        driver.simulate(other, resume=loaded)
+    with pytest.raises(ck.CheckpointError, match="method='wcsph' there, method='isph' here"):
+        driver.simulate(setup, method="isph", resume=loaded)
     with pytest.raises(ck.CheckpointError, match="t_end=0.15 there, t_end=0.3 here"):
-        driver.simulate(setup, method="isph", max_chunk=5, t_end=0.3, resume=saved[0])
+        driver.simulate(setup, t_end=0.3, resume=loaded)
+    with pytest.raises(ck.CheckpointError, match="dtype='float64' there, dtype='float32' here"):
+        driver.simulate(scenes.build(scene, dtype=jnp.float32), resume=loaded)
 
 
 def test_atomic_write_leaves_the_old_file_whole_when_writing_fails(tmp_path):

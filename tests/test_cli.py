@@ -65,3 +65,49 @@ def test_run_projection(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["method"] == "isph" and summary["status"] == "ok"
     assert summary["diagnostics"]["solver_residual_max"] < 1e-3
+
+
+def test_bad_input_through_the_cli(tmp_path, capsys):
+    """Every bad-input case of issue 6, in-process (one line on stderr naming field and value, exit 2,
+    no traceback); they fail before any run starts. The subprocess path is covered above."""
+    from vsph_jax import cli
+
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    nan_toml = tmp_path / "nan.toml"
+    nan_toml.write_text('[scene]\nbase = "dam_break"\ndx = nan\n')
+    empty = tmp_path / "empty.toml"
+    empty.write_text('[scene]\nbase = "dam_break"\nfluid_blocks = []\n')
+    outside = tmp_path / "outside.toml"
+    outside.write_text('[scene]\nbase = "dam_break"\nfluid_blocks = [[[-0.5, 0], [1, 2]]]\n')
+    out = str(tmp_path / "out")
+    cases = [
+        (["dam_brake"], ["unknown scene 'dam_brake'", "did you mean 'dam_break'"]),
+        (["dam_break", "--set", "viscosty=0.1"], ["'viscosty'", "did you mean 'viscosity'"]),
+        (["dam_break", "--set", 'dx="fine"'], ["dx='fine'", "wrong type"]),
+        (["dam_break", "--set", "no_slip=3"], ["no_slip=3", "true or false"]),
+        (["dam_break", "--dx", "nan"], ["dx=nan", "finite number > 0"]),
+        (["dam_break", "--set", "t_end=inf"], ["t_end=inf"]),
+        ([str(nan_toml)], ["dx=nan"]),
+        (["dam_break", "--dx", "0"], ["dx=0.0", "> 0"]),
+        (["dam_break", "--set", "rest_density=-1"], ["rest_density=-1.0"]),
+        (["dam_break", "--set", "dt=0"], ["dt=0.0"]),
+        (["dam_break", "--t-end", "-1"], ["t_end=-1.0"]),
+        (["dam_break", "--set", "viscosity=-0.1"], ["viscosity=-0.1", ">= 0"]),
+        (["dam_break", "--set", "h_factor=2.5"], ["h_factor=2.5", "[1.0, 2.0]"]),
+        ([str(outside)], ["fluid_blocks[0]", "inside the domain"]),
+        ([str(empty)], ["fluid_blocks=()", "no fluid particles"]),
+        (["dam_break", "--set", "dim=4"], ["dim=4", "2 or 3"]),
+        (["dam_break", "--out", str(blocker / "run")], ["--out=", "cannot be written"]),
+        (["dam_break", "--checkpoint-every", "0"], ["--checkpoint-every=0", ">= 1"]),
+        (["dam_break", "--density-tolerance", "-1"], ["--density-tolerance=-1.0"]),
+        (["--resume", str(tmp_path / "nowhere")], ["no checkpoint at"]),
+        ([], ["SCENE", "required"]),
+    ]
+    for args, expected in cases:
+        code = cli.main(["run", *args, "--out", out, "--no-progress"] if "--out" not in args else ["run", *args])
+        err = capsys.readouterr().err
+        assert code == 2, (args, err)
+        assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, (args, err)
+        for text in expected:
+            assert text in err, (args, text, err)

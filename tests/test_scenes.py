@@ -114,3 +114,101 @@ def test_overrides_and_unknown_names():
         scenes.preset("dam_brake")
     with pytest.raises(scenes.SceneError, match="wrong type"):
         scenes.apply_overrides(scenes.preset("dam_break"), {"dx": "'fine'"})
+
+
+# ------------------------------------------------------------ input validation (issue 6)
+@pytest.mark.parametrize("changes, match", [
+    ({"dx": float("inf")}, "dx=inf"),
+    ({"dx": 0.0}, "dx=0.0"),
+    ({"dx": "0.1"}, "dx='0.1'.*finite number"),
+    ({"rest_density": 0.0}, "rest_density=0.0"),
+    ({"dt": 0.0}, "dt=0.0"),
+    ({"dt": float("nan")}, "dt=nan"),
+    ({"t_end": -1.0}, "t_end=-1.0"),
+    ({"t_end": float("inf")}, "t_end=inf"),
+    ({"viscosity": float("nan")}, "viscosity=nan"),
+    ({"artificial_viscosity": -0.1}, "artificial_viscosity=-0.1"),
+    ({"h_factor": 0.5}, r"h_factor=0.5.*\[1.0, 2.0\]"),
+    ({"dim": 2.0}, "dim=2.0"),
+    ({"dim": 1}, "dim=1"),
+    ({"no_slip": "yes"}, "no_slip='yes'.*true or false"),
+    ({"walls": 3}, "walls=3"),
+    ({"periodic": (0, 0)}, "periodic"),
+    ({"gravity": (0.0, float("nan"))}, "gravity"),
+    ({"fluid_blocks": (((-1.0, 0.0), (1.0, 1.0)),)}, r"fluid_blocks\[0\].*inside the domain"),
+])
+def test_more_bad_scene_values_raise_clear_errors(changes, match):
+    with pytest.raises(scenes.SceneError, match=match):
+        dataclasses.replace(scenes.preset("dam_break"), **changes)
+
+
+def test_no_fluid_and_overlapping_walls_are_refused():
+    with pytest.raises(scenes.SceneError, match="fluid_blocks=.*no fluid particles"):
+        scenes.build(dataclasses.replace(scenes.preset("dam_break"), fluid_blocks=()))
+    with pytest.raises(scenes.SceneError, match="fluid_blocks=.*no fluid particles"):  # a block thinner than dx
+        scenes.build(dataclasses.replace(scenes.preset("dam_break"), fluid_blocks=(((0.0, 0.0), (1.0, 0.01)),)))
+    scene = dataclasses.replace(scenes.preset("cavity_re100"), dx=0.1)
+    setup = scenes.build(scene)
+    kind = np.asarray(setup.system.particles.kind)
+    pos = np.asarray(setup.state.position, np.float64)
+    wall, fluid = pos[kind == WALL], pos[kind == FLUID]
+    with pytest.raises(scenes.SceneError, match="fluid=0"):
+        scenes.build_from_particles(scene, fluid[:0], fluid[:0], wall)
+    # an obstacle particle of the user's walls placed 0.01 from fluid particle 5 (less than dx/2)
+    obstacle = np.concatenate([wall, fluid[5:6] + [0.01, 0.0]])
+    with pytest.raises(scenes.SceneError, match=rf"fluid particle 5 .*overlaps wall particle {wall.shape[0]} "):
+        scenes.build_from_particles(scene, fluid, np.zeros_like(fluid), obstacle)
+    moved = fluid.copy()
+    moved[5] = [1.5, 0.5]
+    with pytest.raises(scenes.SceneError, match=r"fluid particle 5 position=\[1.5, 0.5\].*inside the domain"):
+        scenes.build_from_particles(scene, moved, np.zeros_like(moved), wall)
+    obstacle[-1] = fluid[5] + [0.06, 0.0]  # 0.06 from particle 5, but 0.04 from its neighbour along x
+    with pytest.raises(scenes.SceneError, match="overlaps"):
+        scenes.build_from_particles(scene, fluid, np.zeros_like(fluid), obstacle)
+    obstacle[-1] = fluid[5] + [0.05, 0.05]  # the centre of a lattice cell: 0.0707 from its four fluid corners
+    assert scenes.build_from_particles(scene, fluid, np.zeros_like(fluid), obstacle).n_wall == obstacle.shape[0]
+
+
+def test_toml_nan_inf_wrong_type_and_unknown_keys(tmp_path):
+    def toml(body):
+        path = tmp_path / "s.toml"
+        path.write_text(textwrap.dedent(body))
+        return path
+
+    full = """
+        [scene]
+        name = "tank"
+        dim = 2
+        lower = [0, 0]
+        upper = [2, 1]
+        periodic = [false, false]
+        dx = {dx}
+        t_end = 0.5
+        fluid_blocks = [[[0, 0], [1, 0.5]]]
+    """
+    with pytest.raises(scenes.SceneError, match="dx=nan"):
+        scenes.load_toml(toml(full.format(dx="nan")))
+    with pytest.raises(scenes.SceneError, match="dx=inf"):
+        scenes.load_toml(toml(full.format(dx="inf")))
+    with pytest.raises(scenes.SceneError, match="dx='fine'"):
+        scenes.load_toml(toml(full.format(dx='"fine"')))
+    with pytest.raises(scenes.SceneError, match="unknown key 'viscosty'.*did you mean 'viscosity'"):
+        scenes.load_toml(toml(full.format(dx=0.1) + "        viscosty = 0.1\n"))
+    with pytest.raises(scenes.SceneError, match="t_end=nan"):
+        scenes.load_toml(toml('[scene]\nbase = "dam_break"\nt_end = nan\n'))
+    with pytest.raises(scenes.SceneError, match="unknown scene 'dam_brake'.*did you mean 'dam_break'"):
+        scenes.load_toml(toml('[scene]\nbase = "dam_brake"\n'))
+    with pytest.raises(scenes.SceneError, match="base=3"):
+        scenes.load_toml(toml('[scene]\nbase = 3\n'))
+    with pytest.raises(scenes.SceneError, match="not valid TOML"):
+        scenes.load_toml(toml('[scene\n'))
+
+
+def test_unwritable_output_folder(tmp_path):
+    from vsph_jax.io import check_output_dir
+
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    with pytest.raises(ValueError, match="output folder --out=.*file/run.*cannot be written"):
+        check_output_dir(blocker / "run")
+    assert check_output_dir(tmp_path / "new" / "run").is_dir()
