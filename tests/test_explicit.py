@@ -75,12 +75,15 @@ def test_energy_error_bounded_without_drift(tgv):
     assert np.abs(energy - e0).max() > 1e-7 * e0
 
 
-def test_overflow_reallocates_and_matches_large_allocation():
+def test_overflow_reallocates_and_matches_large_allocation(caplog):
     """A list allocated with no head room overflows as the lattice deforms; the driver must
-    reallocate and redo the chunk. Viscous flow, so round-off differences are not amplified."""
+    reallocate, log it and redo the chunk. Viscous flow, so round-off differences are not amplified."""
     setup = scenes.build(dataclasses.replace(scenes.preset("taylor_green"), dx=1 / 20), dtype=jnp.float64)
     tight = neighbor_search(setup.system.space, setup.cutoff, setup.skin, capacity_multiplier=1.0)
-    small = driver.simulate(setup, t_end=0.6, frame_interval=0.15, nbrs=tight.allocate(setup.state.position))
+    with caplog.at_level("WARNING", logger="vsph_jax"):
+        small = driver.simulate(setup, t_end=0.6, frame_interval=0.15, nbrs=tight.allocate(setup.state.position))
+    logged = [r.getMessage() for r in caplog.records if "neighbour list overflowed" in r.getMessage()]
+    assert len(logged) == small.summary["neighbor"]["reallocations"]
     search = neighbor_search(setup.system.space, setup.cutoff, setup.skin)
     big_nbrs = search.allocate(setup.state.position, extra_capacity=40)
     large = driver.simulate(setup, t_end=0.6, frame_interval=0.15, nbrs=big_nbrs)
