@@ -35,21 +35,22 @@ def test_fault_check_names_the_fault_and_the_particle(dam):
         new, _, stats = step(state, nbrs, setup.system, dt)
         return new, check(new, stats, setup.system)
 
-    lower, upper = setup.wall_bounds()
-    assert lower[1] == pytest.approx(-0.05) and upper[1] == np.inf  # open top
+    lower, upper, top = setup.wall_bounds()
+    assert lower[1] == pytest.approx(-0.05) and upper[1] == np.inf and top == 3.0  # open top, 3 m side walls
 
-    def check(tol):
+    def check(tol, wall_top=top):
         return FaultCheck(density_tolerance=jnp.asarray(tol), wall_lower=jnp.asarray(lower),
-                          wall_upper=jnp.asarray(upper))
+                          wall_upper=jnp.asarray(upper), wall_top=jnp.asarray(wall_top))
 
     nbrs = search.allocate(setup.state.position)
     dt = jnp.asarray(setup.dt)
 
-    def run(particle=None, velocity=None, tol=0.15):
+    def run(particle=None, velocity=None, tol=0.15, wall_top=top):
         v = np.array(setup.state.velocity)
         if particle is not None:
             v[particle] = velocity
-        new, fault = step_and_check(dataclasses.replace(setup.state, velocity=jnp.asarray(v)), nbrs, dt, check(tol))
+        new, fault = step_and_check(dataclasses.replace(setup.state, velocity=jnp.asarray(v)), nbrs, dt,
+                                    check(tol, wall_top))
         run.new = new
         return int(fault.code), int(fault.particle), float(fault.value)
 
@@ -61,6 +62,8 @@ def test_fault_check_names_the_fault_and_the_particle(dam):
     x0 = np.asarray(setup.state.position)[0]
     assert x0[1] < 0.1 and FLUID == int(setup.system.particles.kind[0])
     assert run(0, (0.0, -0.2 / setup.dt))[:2] == (3, 0)  # 0.2 m down: into the floor's wall layers
+    assert run(0, (-0.2 / setup.dt, 0.0))[:2] == (3, 0)  # 0.2 m left: into the side wall
+    assert run(0, (-0.2 / setup.dt, 0.0), wall_top=0.0)[0] == 0  # the same above the side wall's top
     assert run(7, (np.nan, 0.0), tol=1e-4)[0] == 1        # precedence: non-finite before density
     # density: the most compressed fluid particle of the initial state, computed here independently
     rho = np.asarray(density(setup.state.position, setup.system, pairs_of(nbrs)))

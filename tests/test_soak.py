@@ -1,6 +1,7 @@
 """Soak test (slow, not in the default suite): the dam break to t = 10 s.
 
-Run it with ``python -m pytest -m slow tests/test_soak.py -s`` (a few minutes on 2 cores). It reports
+Run it with ``python -m pytest -m slow tests/test_soak.py -s``. The dam break at dx = a/20 (800 fluid
+particles), the explicit scheme in float32: about 43,000 steps. It reports
 mass, particle count, volume and the energy balance, and checks that memory stays flat while frames are
 written (frames go to disk and are not held: a leak of one frame per frame interval would show).
 """
@@ -23,7 +24,7 @@ def _rss_bytes() -> int:
 @pytest.mark.slow
 @pytest.mark.skipif(not os.path.exists("/proc/self/statm"), reason="needs /proc to sample memory")
 def test_dam_break_ten_seconds(tmp_path):
-    scene = dataclasses.replace(scenes.preset("dam_break"), t_end=10.0, frame_interval=0.02)
+    scene = dataclasses.replace(scenes.preset("dam_break"), dx=0.05, t_end=10.0, frame_interval=0.02)
     setup = scenes.build(scene, dtype=jnp.float32)
     mass = np.asarray(setup.system.particles.mass, np.float64)
     fluid = np.asarray(setup.system.particles.kind) == FLUID

@@ -9,7 +9,8 @@ outside ``jit``.
 Faults, in the order they are reported when a step has several (:data:`FAULTS`):
 non-finite position or velocity; a particle outside the domain (beyond the outer face
 of the walls or the head room); a fluid particle that crossed a wall (beyond the
-centres of a wall's first particle layer, half a spacing outside the fluid domain); the
+centres of a wall's first particle layer, half a spacing outside the fluid domain, and
+below the top of the side walls of an open tank); the
 pressure solve not converging; the density error beyond its tolerance. The density error
 is the fluid's largest compression :math:`\max_i(\rho_i/\rho_0 - 1)`: expansion is not
 a fault, since next to a free surface the summation density is low by construction.
@@ -118,11 +119,14 @@ class FaultCheck(eqx.Module):
         wall_lower, wall_upper: (d,) a fluid particle below ``wall_lower`` or above
             ``wall_upper`` along any axis has crossed a wall; ``-inf``/``inf`` where there is
             no wall (periodic axes, an open top). See :meth:`vsph_jax.scenes.Setup.wall_bounds`.
+        wall_top: the height of the side walls (last axis): above it a particle may pass a
+            side wall's line without crossing the wall (``inf``: walls all the way up).
     """
 
     density_tolerance: jax.Array
     wall_lower: jax.Array
     wall_upper: jax.Array
+    wall_top: jax.Array = eqx.field(default_factory=lambda: jnp.asarray(jnp.inf))
 
     def __call__(self, state: State, stats: StepStats, system: System) -> Fault:
         """The fault of one step (after it); jittable, never raises."""
@@ -130,7 +134,9 @@ class FaultCheck(eqx.Module):
         x = state.position
         lower = self.wall_lower.astype(x.dtype).reshape((1, -1))
         upper = self.wall_upper.astype(x.dtype).reshape((1, -1))
-        crossed_i = fluid & jnp.any((x < lower) | (x > upper), axis=-1)
+        beyond = (x < lower) | (x > upper)
+        below_top = x[:, -1] <= self.wall_top.astype(x.dtype)
+        crossed_i = fluid & ((jnp.any(beyond[:, :-1], axis=-1) & below_top) | beyond[:, -1])
         dense = stats.max_compression > self.density_tolerance
         flags = jnp.stack([stats.nonfinite, stats.escaped, jnp.any(crossed_i), stats.solver_failed, dense])
         code = jnp.where(jnp.any(flags), jnp.argmax(flags) + 1, 0).astype(jnp.int32)

@@ -266,9 +266,9 @@ def simulate(
         raise CheckpointError(f"checkpoint's chunk plan {resume.progress['plan']} differs from this run's {list(plan)}")
     chunk_fn = chunk_function(step_fn, chunk)
     dtype = state.position.dtype
-    lower, upper = setup.wall_bounds()
+    lower, upper, top = setup.wall_bounds()
     check = FaultCheck(density_tolerance=jnp.asarray(tolerance, dtype), wall_lower=jnp.asarray(lower, dtype),
-                       wall_upper=jnp.asarray(upper, dtype))
+                       wall_upper=jnp.asarray(upper, dtype), wall_top=jnp.asarray(top, dtype))
 
     wall_start = _time.perf_counter()
     counters = {"reallocations": 0, "retries": 0, "steps": 0, "chunks": 0, "frame": 0, "max_speed": 0.0,

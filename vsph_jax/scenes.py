@@ -362,20 +362,24 @@ class Setup:
     n_wall: int
     extras: dict = field(default_factory=dict)
 
-    def wall_bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        """(lower, upper), each (d,): a fluid particle beyond them has crossed a wall.
+    def wall_bounds(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """(lower, upper, top): where a fluid particle has crossed a wall.
 
-        The bound is the centre line of a wall's first particle layer, half a spacing
-        outside the fluid domain; ``-inf``/``inf`` along periodic axes, above an open top
-        and everywhere for ``walls = "none"``.
+        ``lower``, ``upper`` (d,) are the centre lines of the walls' first particle layers,
+        half a spacing outside the fluid domain; ``-inf``/``inf`` along periodic axes, above
+        an open top and everywhere for ``walls = "none"``. ``top`` is the height of the side
+        walls of an open tank (``upper[-1]``; ``inf`` otherwise): a splash above it may pass
+        over a side wall without crossing it.
         """
         s = self.scene
         walled = ~np.asarray(s.periodic) & (s.walls != "none")
         lower = np.where(walled, np.asarray(s.lower) - 0.5 * s.dx, -np.inf)
         upper = np.where(walled, np.asarray(s.upper) + 0.5 * s.dx, np.inf)
+        top = np.inf
         if s.walls == "open_top":
             upper[-1] = np.inf
-        return lower, upper
+            top = float(s.upper[-1])
+        return lower, upper, top
 
 
 def make_kernel(scene: Scene) -> Kernel:
