@@ -50,7 +50,9 @@ def test_dam_break_ten_seconds(tmp_path):
           f"({100 * (e0 - e1) / e0:.1f} % dissipated), max over the run {energies.max():.6g} J; "
           f"RSS {rss[warm] / 2**20:.0f} -> {rss[-1] / 2**20:.0f} MiB over {len(rss) - warm} frames "
           f"(holding them would add {held / 2**20:.0f} MiB)")
-    assert s["status"] == "ok" and abs(float(result.state.time) - 10.0) < 1e-3
+    # the plan reaches t_end exactly; the float32 clock, summed step by step, drifts (1e-4 relative measured)
+    assert s["status"] == "ok" and s["steps"] * s["dt"] == pytest.approx(10.0, rel=1e-12)
+    assert float(result.state.time) == pytest.approx(10.0, rel=5e-4)
     assert len(list((tmp_path / "frames").glob("frame_*.npz"))) == s["frames"] == 501
     assert count[-1] == count[0] == setup.n_fluid
     assert abs(d["volume_final"] / d["volume_initial"] - 1.0) < 0.05

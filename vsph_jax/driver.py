@@ -155,9 +155,16 @@ def _frame_density(position, nbrs, system):
 
 
 def run_config(setup: Setup, method: str, t_end: float, frame_interval, neighbor_format: str, max_chunk: int,
-               density_tolerance: float, adaptive: bool, max_halvings: int) -> dict:
-    """The identity of a run (JSON-compatible): what a checkpoint must match to be resumed."""
+               density_tolerance: float, adaptive: bool, max_halvings: int, custom_system: bool = False,
+               projection_options: dict | None = None) -> dict:
+    """The identity of a run (JSON-compatible): what a checkpoint must match to be resumed.
+
+    A run given its own ``system`` (not the setup's) is marked, since a resume rebuilds the
+    system from the setup; projection options are recorded by their ``repr``.
+    """
     return {
+        "custom_system": bool(custom_system),
+        "projection_options": None if not projection_options else repr(sorted(projection_options.items())),
         "scene": scene_to_dict(setup.scene),
         "method": method,
         "dtype": str(np.dtype(setup.state.position.dtype)),
@@ -223,6 +230,8 @@ def simulate(
             (not after the last); a chunk is ``summary["chunk_steps"]`` steps.
         resume: a :class:`~vsph_jax.checkpoint.Checkpoint` of this run to continue from;
             its configuration must match (else :class:`~vsph_jax.checkpoint.CheckpointError`).
+            A run started with its own ``system`` must be resumed with it again (the
+            checkpoint records that one was given, not its values).
 
     Raises:
         ValueError: bad arguments (before any work).
@@ -244,14 +253,15 @@ def simulate(
     tolerance = DENSITY_TOLERANCE[method] if density_tolerance is None else density_tolerance
     if isinstance(tolerance, bool) or not isinstance(tolerance, (int, float)) or not tolerance > 0:
         raise ValueError(f"density_tolerance={density_tolerance!r} is invalid; expected a number > 0 (inf: off)")
-    if resume is not None and (state is not None or system is not None or nbrs is not None):
-        raise ValueError("resume restores the state and the neighbour list; do not pass state, system or nbrs")
+    if resume is not None and (state is not None or nbrs is not None):
+        raise ValueError("resume restores the state and the neighbour list; do not pass state or nbrs")
+    custom_system = system is not None and system is not setup.system
     state = setup.state if state is None else state
     system = setup.system if system is None else system
     if nbrs is not None:
         neighbor_format = format_of(nbrs)
     config = run_config(setup, method, t_end, frame_interval, neighbor_format, max_chunk, float(tolerance), adaptive,
-                        max_halvings)
+                        max_halvings, custom_system, projection_options)
     if resume is not None:
         resume.check_matches(config)
     search = neighbor_search(system.space, setup.cutoff, setup.skin, format=neighbor_format)
