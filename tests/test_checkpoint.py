@@ -71,19 +71,13 @@ def test_sigkill_then_resume_equals_uninterrupted_run_bit_for_bit(tmp_path, caps
     assert "method='wcsph' there" in capsys.readouterr().err
 
 
-@pytest.fixture(scope="module")
-def projection_run(tmp_path_factory):  # ~20 s on 2 cores (two compiles of the projection step), hence slow
-    """An uninterrupted projection run that hands every checkpoint to a list."""
+@pytest.mark.slow  # ~20 s on 2 cores: two compiles of the projection step
+def test_projection_resume_from_a_saved_file_is_bit_for_bit(tmp_path):
     scene = dataclasses.replace(scenes.preset("hydrostatic"), dx=0.1, t_end=0.15, frame_interval=0.05)
     setup = scenes.build(scene, dtype=jnp.float64, method="isph")
     saved = []
     result = driver.simulate(setup, method="isph", max_chunk=5, checkpoint_every=1, on_checkpoint=saved.append)
-    return setup, result, saved, tmp_path_factory.mktemp("ckpt")
-
-
-@pytest.mark.slow
-def test_projection_resume_from_a_saved_file_is_bit_for_bit(projection_run):
-    setup, result, saved, folder = projection_run
+    folder = tmp_path
     assert len(saved) == result.summary["checkpoints"]["written"] == 2  # 3 chunks, none after the last
     path = ck.save_checkpoint(folder / ck.CHECKPOINT_NAME, saved[0])
     loaded = ck.load_checkpoint(folder)
