@@ -212,3 +212,26 @@ def test_unwritable_output_folder(tmp_path):
     with pytest.raises(ValueError, match="output folder --out=.*file/run.*cannot be written"):
         check_output_dir(blocker / "run")
     assert check_output_dir(tmp_path / "new" / "run").is_dir()
+
+
+def test_fluid_wall_overlap_search_equals_all_pairs():
+    """The cell-hashed search for fluid-wall pairs nearer than r against all pairs (minimum image)."""
+    rng = np.random.default_rng(0)
+    for _ in range(100):
+        d = int(rng.integers(2, 4))
+        periodic = rng.random(d) < 0.5
+        lower, upper = np.zeros(d), rng.uniform(0.5, 2.0, d)
+        fluid = rng.uniform(lower, upper, (int(rng.integers(1, 60)), d))
+        wall = rng.uniform(lower - 0.3, upper + 0.3, (int(rng.integers(1, 60)), d))
+        wall = np.where(periodic, lower + np.mod(wall - lower, upper - lower), wall)
+        r = rng.uniform(0.02, 0.3)
+        length = np.where(periodic, upper - lower, 1.0)
+        diff = fluid[:, None] - wall[None]
+        diff = np.where(periodic, diff - length * np.round(diff / length), diff)
+        dist = np.sqrt(np.sum(diff**2, axis=-1))
+        found = scenes._closest_wall(fluid, wall, lower, upper, periodic, r)
+        if dist.min() < r:
+            i, j = np.unravel_index(np.argmin(dist), dist.shape)
+            assert found is not None and found[1] == pytest.approx(dist[i, j], abs=1e-12)
+        else:
+            assert found is None

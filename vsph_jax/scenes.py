@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import itertools
 import json
 import math
 import tomllib
@@ -453,25 +454,53 @@ def _wall_particles(scene: Scene, kernel: Kernel):
     return pos, vel
 
 
-def _closest_wall(fluid, wall, lower, upper, periodic, block: int = 4_000_000):
-    """(fluid index, distance, wall index) of the closest fluid-wall pair, or ``None``.
+def _closest_wall(fluid, wall, lower, upper, periodic, radius):
+    """(fluid index, distance, wall index) of the closest fluid-wall pair nearer than
+    ``radius``, or ``None``.
 
-    Minimum image along periodic axes; brute force in blocks of about ``block`` pairs
-    (a few seconds at most for 10^5 x 10^4 particles, run once per build).
+    Minimum image along periodic axes. Cell hashing: both sets are binned into cells of
+    side >= ``radius``, and each fluid particle is compared with the wall particles of its
+    3^d neighbouring cells (found by a binary search over the sorted cell keys), so the cost
+    is O(N log N) rather than the O(N_fluid N_wall) of all pairs.
     """
     if fluid.shape[0] == 0 or wall.shape[0] == 0:
         return None
+    d = fluid.shape[1]
+    lower, upper, periodic = np.asarray(lower, float), np.asarray(upper, float), np.asarray(periodic, bool)
     length = np.where(periodic, upper - lower, 1.0)
-    rows = max(1, block // wall.shape[0])
+    both = np.concatenate([fluid, wall])
+    ncell = np.where(periodic, np.maximum(1, np.floor(length / radius)), 1).astype(np.int64)
+    size = np.where(periodic, length / ncell, radius)
+    origin = np.where(periodic, lower, both.min(axis=0) - radius)
+    ncell = np.where(periodic, ncell, np.ceil((both.max(axis=0) + radius - origin) / radius).astype(np.int64) + 1)
+    stride = np.cumprod(np.concatenate([[1], ncell[:-1]])).astype(np.int64)
+
+    def cells(x):
+        c = np.floor((x - origin) / size).astype(np.int64)
+        return np.where(periodic, np.mod(c, ncell), c)
+
+    wall_keys = cells(wall) @ stride
+    order = np.argsort(wall_keys, kind="stable")
+    sorted_keys = wall_keys[order]
+    fluid_cells = cells(fluid)
     best = (None, np.inf, None)
-    for start in range(0, fluid.shape[0], rows):
-        d = fluid[start:start + rows, None, :] - wall[None, :, :]
-        d = np.where(periodic, d - length * np.round(d / length), d)
-        r2 = np.sum(d * d, axis=-1)
-        i, j = np.unravel_index(np.argmin(r2), r2.shape)
-        if r2[i, j] < best[1] ** 2:
-            best = (start + int(i), float(np.sqrt(r2[i, j])), int(j))
-    return best
+    for offset in itertools.product((-1, 0, 1), repeat=d):
+        c = fluid_cells + np.asarray(offset)
+        c = np.where(periodic, np.mod(c, ncell), c)
+        valid = np.all((c >= 0) & (c < ncell), axis=1)
+        keys = c @ stride
+        first = np.searchsorted(sorted_keys, keys, "left")
+        count = np.where(valid, np.searchsorted(sorted_keys, keys, "right") - first, 0)
+        for k in range(int(count.max(initial=0))):
+            rows = np.nonzero(count > k)[0]
+            cols = order[first[rows] + k]
+            diff = fluid[rows] - wall[cols]
+            diff = np.where(periodic, diff - length * np.round(diff / length), diff)
+            dist = np.sqrt(np.sum(diff * diff, axis=-1))
+            i = int(np.argmin(dist))
+            if dist[i] < min(best[1], radius):
+                best = (int(rows[i]), float(dist[i]), int(cols[i]))
+    return None if best[0] is None else best
 
 
 def build(scene: Scene, dtype=jnp.float32, method: str = "wcsph") -> Setup:
@@ -534,8 +563,8 @@ def build_from_particles(scene: Scene, fluid_position, fluid_velocity, wall_posi
         bad = int(np.argmax(outside))
         _fail(scene.name, f"fluid particle {bad} position", fluid_position[bad].tolist(),
               f"must lie inside the domain lower={scene.lower}, upper={scene.upper}")
-    close = _closest_wall(fluid_position, wall_position, lower, upper, periodic)
-    if close is not None and close[1] < 0.5 * scene.dx:
+    close = _closest_wall(fluid_position, wall_position, lower, upper, periodic, 0.5 * scene.dx)
+    if close is not None:
         bad, dist, wall = close
         _fail(scene.name, f"fluid particle {bad} position", fluid_position[bad].tolist(),
               f"overlaps wall particle {wall} at {wall_position[wall].tolist()} (distance {dist:.3g}); "
