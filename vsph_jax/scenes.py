@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import itertools
+import json
 import math
 import tomllib
 from dataclasses import dataclass, field
@@ -34,12 +36,14 @@ from .lagrangian import ArtificialViscosity, Model, MorrisViscosity, QuadraticEn
 from .neighbors import make_space
 from .particles import FLUID, WALL, Particles, State
 
-__all__ = ["Scene", "Setup", "SceneError", "PRESETS", "preset", "build", "build_from_particles", "load_toml", "apply_overrides"]
+__all__ = ["Scene", "Setup", "SceneError", "PRESETS", "preset", "build", "build_from_particles", "load_toml", "apply_overrides",
+           "scene_to_dict", "scene_from_dict"]
 
 KERNELS = {"cubic_spline": CubicSpline, "wendland_c2": WendlandC2}
 EOS = ("tait", "quadratic")
 WALLS = ("none", "box", "open_top")
 VELOCITY_FIELDS = ("zero", "taylor_green")
+H_FACTOR_RANGE = (1.0, 2.0)  # h/dx allowed for both kernels (support 2h)
 
 
 class SceneError(ValueError):
@@ -96,12 +100,22 @@ def _finite_number(x) -> bool:
 
 def _validate(s: Scene):
     n = s.name
-    if s.dim not in (2, 3):
-        _fail(n, "dim", s.dim, "allowed: 2 or 3")
+    if not isinstance(s.name, str) or not s.name:
+        _fail(n, "name", s.name, "expected a non-empty string")
+    if isinstance(s.dim, bool) or not isinstance(s.dim, int) or s.dim not in (2, 3):
+        _fail(n, "dim", s.dim, "allowed: 2 or 3 (an integer)")
+    for fname in ("walls", "kernel", "equation_of_state", "initial_velocity", "description"):
+        if not isinstance(getattr(s, fname), str):
+            _fail(n, fname, getattr(s, fname), "expected a string")
+    for fname in ("no_slip", "allow_tension", "hydrostatic_start", "compressible_projection"):
+        if not isinstance(getattr(s, fname), bool):
+            _fail(n, fname, getattr(s, fname), "expected true or false")
     for fname in ("lower", "upper", "periodic"):
         v = getattr(s, fname)
         if not isinstance(v, tuple) or len(v) != s.dim:
             _fail(n, fname, v, f"expected a sequence of {s.dim} entries (one per axis)")
+    if not all(isinstance(x, bool) for x in s.periodic):
+        _fail(n, "periodic", s.periodic, "expected true or false per axis")
     for fname in ("lower", "upper"):
         if not all(_finite_number(x) for x in getattr(s, fname)):
             _fail(n, fname, getattr(s, fname), "expected finite numbers")
@@ -120,8 +134,10 @@ def _validate(s: Scene):
         v = getattr(s, fname)
         if v is not None and (not _finite_number(v) or not v > 0):
             _fail(n, fname, v, "expected a finite number > 0 (or unset)")
-    if not 1.0 <= s.h_factor <= 2.0:
-        _fail(n, "h_factor", s.h_factor, "the kernels support h/dx in [1.0, 2.0]")
+    if not H_FACTOR_RANGE[0] <= s.h_factor <= H_FACTOR_RANGE[1]:
+        _fail(n, "h_factor", s.h_factor, f"the kernels support h/dx in [{H_FACTOR_RANGE[0]}, {H_FACTOR_RANGE[1]}] "
+              f"(fewer neighbours than h/dx = 1 gives are too few for the summation density, more than 2 is "
+              f"needlessly costly)")
     if s.kernel not in KERNELS:
         _fail(n, "kernel", s.kernel, f"allowed: {sorted(KERNELS)}")
     if s.equation_of_state not in EOS:
@@ -279,6 +295,23 @@ def apply_overrides(scene: Scene, overrides: dict) -> Scene:
     return dataclasses.replace(scene, **changes)
 
 
+def scene_to_dict(scene: Scene) -> dict:
+    """The scene as plain JSON-compatible values (tuples become lists)."""
+    return json.loads(json.dumps(dataclasses.asdict(scene)))
+
+
+def scene_from_dict(values: dict, source: str = "scene") -> Scene:
+    """The inverse of :func:`scene_to_dict`; unknown keys are refused."""
+    fields = {f.name for f in dataclasses.fields(Scene)}
+    unknown = sorted(set(values) - fields)
+    if unknown:
+        raise SceneError(f"{source}: unknown scene key {unknown[0]!r}")
+    out = {k: _tuplify(v) if isinstance(v, list) else v for k, v in values.items()}
+    if isinstance(out.get("periodic"), tuple):
+        out["periodic"] = tuple(bool(x) for x in out["periodic"])
+    return Scene(**out)
+
+
 def load_toml(path) -> Scene:
     """Read a scene from a TOML file: a ``[scene]`` table, optionally ``base = "preset"``."""
     try:
@@ -292,6 +325,8 @@ def load_toml(path) -> Scene:
         raise SceneError(f"scene file {str(path)!r}: expected a [scene] table")
     table = dict(data["scene"])
     base = table.pop("base", None)
+    if base is not None and not isinstance(base, str):
+        raise SceneError(f"scene file {str(path)!r}: base={base!r} is invalid; expected a preset name (a string)")
     if base is not None:
         return apply_overrides(preset(base), table)
     fields = {f.name for f in dataclasses.fields(Scene)}
@@ -327,6 +362,25 @@ class Setup:
     n_fluid: int
     n_wall: int
     extras: dict = field(default_factory=dict)
+
+    def wall_bounds(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """(lower, upper, top): where a fluid particle has crossed a wall.
+
+        ``lower``, ``upper`` (d,) are the centre lines of the walls' first particle layers,
+        half a spacing outside the fluid domain; ``-inf``/``inf`` along periodic axes, above
+        an open top and everywhere for ``walls = "none"``. ``top`` is the height of the side
+        walls of an open tank (``upper[-1]``; ``inf`` otherwise): a splash above it may pass
+        over a side wall without crossing it.
+        """
+        s = self.scene
+        walled = ~np.asarray(s.periodic) & (s.walls != "none")
+        lower = np.where(walled, np.asarray(s.lower) - 0.5 * s.dx, -np.inf)
+        upper = np.where(walled, np.asarray(s.upper) + 0.5 * s.dx, np.inf)
+        top = np.inf
+        if s.walls == "open_top":
+            upper[-1] = np.inf
+            top = float(s.upper[-1])
+        return lower, upper, top
 
 
 def make_kernel(scene: Scene) -> Kernel:
@@ -400,6 +454,55 @@ def _wall_particles(scene: Scene, kernel: Kernel):
     return pos, vel
 
 
+def _closest_wall(fluid, wall, lower, upper, periodic, radius):
+    """(fluid index, distance, wall index) of the closest fluid-wall pair nearer than
+    ``radius``, or ``None``.
+
+    Minimum image along periodic axes. Cell hashing: both sets are binned into cells of
+    side >= ``radius``, and each fluid particle is compared with the wall particles of its
+    3^d neighbouring cells (found by a binary search over the sorted cell keys), so the cost
+    is O(N log N) rather than the O(N_fluid N_wall) of all pairs.
+    """
+    if fluid.shape[0] == 0 or wall.shape[0] == 0:
+        return None
+    d = fluid.shape[1]
+    lower, upper, periodic = np.asarray(lower, float), np.asarray(upper, float), np.asarray(periodic, bool)
+    length = np.where(periodic, upper - lower, 1.0)
+    both = np.concatenate([fluid, wall])
+    ncell = np.where(periodic, np.maximum(1, np.floor(length / radius)), 1).astype(np.int64)
+    size = np.where(periodic, length / ncell, radius)
+    origin = np.where(periodic, lower, both.min(axis=0) - radius)
+    ncell = np.where(periodic, ncell, np.ceil((both.max(axis=0) + radius - origin) / radius).astype(np.int64) + 1)
+    stride = np.cumprod(np.concatenate([[1], ncell[:-1]])).astype(np.int64)
+
+    def cells(x):
+        c = np.floor((x - origin) / size).astype(np.int64)
+        return np.where(periodic, np.mod(c, ncell), c)
+
+    wall_keys = cells(wall) @ stride
+    order = np.argsort(wall_keys, kind="stable")
+    sorted_keys = wall_keys[order]
+    fluid_cells = cells(fluid)
+    best = (None, np.inf, None)
+    for offset in itertools.product((-1, 0, 1), repeat=d):
+        c = fluid_cells + np.asarray(offset)
+        c = np.where(periodic, np.mod(c, ncell), c)
+        valid = np.all((c >= 0) & (c < ncell), axis=1)
+        keys = c @ stride
+        first = np.searchsorted(sorted_keys, keys, "left")
+        count = np.where(valid, np.searchsorted(sorted_keys, keys, "right") - first, 0)
+        for k in range(int(count.max(initial=0))):
+            rows = np.nonzero(count > k)[0]
+            cols = order[first[rows] + k]
+            diff = fluid[rows] - wall[cols]
+            diff = np.where(periodic, diff - length * np.round(diff / length), diff)
+            dist = np.sqrt(np.sum(diff * diff, axis=-1))
+            i = int(np.argmin(dist))
+            if dist[i] < min(best[1], radius):
+                best = (int(rows[i]), float(dist[i]), int(cols[i]))
+    return None if best[0] is None else best
+
+
 def build(scene: Scene, dtype=jnp.float32, method: str = "wcsph") -> Setup:
     """Build a preset or user scene: fluid from ``fluid_blocks``, walls from ``walls``.
 
@@ -460,6 +563,12 @@ def build_from_particles(scene: Scene, fluid_position, fluid_velocity, wall_posi
         bad = int(np.argmax(outside))
         _fail(scene.name, f"fluid particle {bad} position", fluid_position[bad].tolist(),
               f"must lie inside the domain lower={scene.lower}, upper={scene.upper}")
+    close = _closest_wall(fluid_position, wall_position, lower, upper, periodic, 0.5 * scene.dx)
+    if close is not None:
+        bad, dist, wall = close
+        _fail(scene.name, f"fluid particle {bad} position", fluid_position[bad].tolist(),
+              f"overlaps wall particle {wall} at {wall_position[wall].tolist()} (distance {dist:.3g}); "
+              f"fluid and wall particles must be at least dx/2 = {0.5 * scene.dx:.3g} apart")
     layers = boundaries.wall_layers(kernel, h, scene.dx)
     thick = layers * scene.dx
     lo_sp = np.where(periodic, lower, lower - thick)
