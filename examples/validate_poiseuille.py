@@ -59,6 +59,7 @@ def main(argv=None):
     ap.add_argument("--dx", type=float, default=None, help="spacing in m (scene default 5e-5: 20 across)")
     ap.add_argument("--dtype", default="float64", choices=("float32", "float64"))
     ap.add_argument("--tolerance", type=float, default=0.03, help="allowed max error / steady centreline speed")
+    ap.add_argument("--cg-tol", type=float, default=None, help="projection: CG relative tolerance")
     ap.add_argument("--small", action="store_true", help="10 particles across, to tau = 0.1")
     ap.add_argument("--out", type=Path, default=HERE / "results")
     args = ap.parse_args(argv)
@@ -89,10 +90,15 @@ def main(argv=None):
         frames[round(float(f["time"]) / t_scale, 6)] = (f["position"][f["kind"] == 0], f["velocity"][f["kind"] == 0])
 
     t0 = time.perf_counter()
-    result = simulate(setup, method=args.method, on_frame=on_frame)
+    options = None
+    if args.method == "isph" and args.cg_tol is not None:
+        from vsph_jax.projection import ConjugateGradient
+
+        options = {"solver": ConjugateGradient(tol=args.cg_tol)}
+    result = simulate(setup, method=args.method, on_frame=on_frame, projection_options=options)
     wall = time.perf_counter() - t0
     u_ref = force * width**2 / (8 * nu)
-    report = {"method": args.method, "dtype": args.dtype, "dx": dx, "particles_across": round(width / dx),
+    report = {"method": args.method, "dtype": args.dtype, "dx": dx, "cg_tol": args.cg_tol, "particles_across": round(width / dx),
               "steps": result.summary["steps"], "dt": result.summary["dt"], "wall_time_s": wall,
               "series_vs_refdata_max_abs": check_series_against_refdata(), "profiles": []}
     for tau in taus:

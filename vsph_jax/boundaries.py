@@ -18,7 +18,8 @@ Contract:
       so all wall forces still come from the same Lagrangian.
     * No-slip and free-slip are properties of the viscous term
       (:class:`vsph_jax.lagrangian.MorrisViscosity`); a moving wall (a cavity lid)
-      is a wall whose prescribed velocity is non-zero.
+      is a wall whose prescribed velocity is non-zero; wall particles keep their
+      positions (the lid is a belt: its velocity enters only the viscous term).
 
 References:
     Bonet & Lok (1999); Adami, Hu & Adams (2012) for the dummy-particle idea that

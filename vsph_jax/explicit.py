@@ -83,7 +83,7 @@ def central_difference(neighbor: NeighborSearch):
         fluid = particles.fluid[:, None]
         inv_m = 1.0 / particles.mass[:, None]
         v_new = jnp.where(fluid, v + dt * force * inv_m, v)
-        x_new = system.space.shift(x, dt * v_new)
+        x_new = system.space.shift(x, dt * jnp.where(fluid, v_new, 0.0))  # walls stay put (a lid is a belt)
 
         potential = kinetic_energy(v, particles) - lag
         energy = kinetic_energy(0.5 * (v + v_new), particles) + potential

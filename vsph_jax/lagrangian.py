@@ -192,6 +192,9 @@ class MorrisViscosity(Dissipation):
     integrated, so their share does not matter): R stays quadratic in v. Without it the fluid
     sticks to the wall particles' own positions, half a spacing inside the wall: a Poiseuille
     channel then flows as if it were one spacing wider (about 10 % fast at 20 particles across).
+    Morris et al. cap beta at 1.5; with that cap a Poiseuille channel 10 particles across ran 9.4 %
+    fast at steady state here (2.6 % with 2, 2.0 % with 3: ``validate_poiseuille.py``), so the
+    default cap is 3.
     ``wall_box = (lower, upper)`` is the fluid region whose faces (along ``bounded`` axes) are
     the wall surfaces; ``None`` keeps the wall particles' own velocity.
     """
@@ -200,7 +203,7 @@ class MorrisViscosity(Dissipation):
     no_slip: bool = eqx.field(static=True, default=True)
     wall_box: tuple | None = None
     bounded: tuple | None = eqx.field(static=True, default=None)
-    beta_max: float = eqx.field(static=True, default=1.5)
+    beta_max: float = eqx.field(static=True, default=3.0)
 
     def wall_factor(self, geom, fi, fj):
         r""":math:`\beta_{AB}` per pair (1 for fluid-fluid and wall-wall pairs)."""

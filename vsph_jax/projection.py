@@ -445,7 +445,16 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
 
         scale = rhs_scale(ps, system, jnp.linalg.norm(v_tilde, axis=-1) + jnp.linalg.norm(v, axis=-1))
 
+        n_constrained = jnp.maximum(jnp.sum(ps.constrained), 1)
+
         def solve(rhs):
+            # No Dirichlet value (periodic box, closed channel): a uniform pressure exerts no force, so
+            # A is (nearly) singular along the constant and the system is consistent only for a rhs
+            # orthogonal to it (the rhs's mean is the rate of the total SPH volume, round-off and
+            # O(h^2) here). Without this CG stalled in a closed Poiseuille channel (residual 1e-5 after
+            # 2,000 iterations, step 108).
+            mean = jnp.sum(jnp.where(ps.constrained, rhs, 0.0)) / n_constrained
+            rhs = jnp.where(no_dirichlet & ps.constrained, rhs - mean, rhs)
             return solve_with(ps, slv, diagonal, rhs, scale)
 
         if constraint == "velocity":
@@ -460,7 +469,7 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
             info = None
             for _ in range(newton_iterations):
                 v_new = jnp.where(fluid, v_tilde + 0.5 * dt * ps.pressure_acceleration(ps.expand(dp)), v)
-                x_new = system.space.shift(x, dt * v_new)
+                x_new = system.space.shift(x, dt * jnp.where(fluid, v_new, 0.0))  # walls stay put (a lid is a belt)
                 j_new = rho0 / constraint_density(x_new, system, pairs)
                 resid = ps.restrict(to_rate * (j_new + j_n - 2.0)) + ps.compliance * (ps.expand(p_old) + dp)
                 delta, info = solve(-resid)
@@ -475,7 +484,7 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
         p_new = fix_constant(ps.expand(p_old) + dp)
 
         v_new = jnp.where(fluid, v_tilde + 0.5 * dt * ps.pressure_acceleration(dp), v)
-        x_new = system.space.shift(x, dt * v_new)
+        x_new = system.space.shift(x, dt * jnp.where(fluid, v_new, 0.0))  # walls stay put (a lid is a belt)
 
         p_mean = fix_constant(ps.expand(p_old) + 0.5 * dp)
         new_state = State(position=x_new, velocity=v_new, pressure=p_mean, time=state.time + dt, step=state.step + 1,

@@ -1,0 +1,86 @@
+"""Density drift of the two projection constraints: the paper's velocity level and eq. (20) itself.
+
+The velocity-level constraint (eqs. 36-41) makes the density *rate* of the central velocity
+vanish; the O(dt^2) density change it leaves each step is never corrected, so the fluid volume
+(sum of m/rho over fluid particles) drifts. The position-level form solves eq. (20),
+J^{n+1} + J^n = 2, by Newton iterations whose linear step is the same CG solve.
+
+This script runs one scene with both forms and the same dt, records the fluid volume and the
+largest compression per chunk, and writes ``examples/results/constraint_drift.json`` and
+``.png``. Default: the hydrostatic tank (a tank at rest: any drift is the scheme's) and the dam
+break, at coarse resolution; ``--small`` shortens both (for the test suite).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+
+
+def run(scene_name, dx, t_end, constraint, dtype):
+    import jax.numpy as jnp
+
+    from vsph_jax import scenes
+    from vsph_jax.driver import simulate
+
+    scene = scenes.apply_overrides(scenes.preset(scene_name), {"dx": str(dx), "t_end": str(t_end),
+                                                              "frame_interval": str(t_end)})
+    setup = scenes.build(scene, dtype=getattr(jnp, dtype), method="isph")
+    t0 = time.perf_counter()
+    result = simulate(setup, method="isph", max_chunk=20, projection_options={"constraint": constraint})
+    wall = time.perf_counter() - t0
+    v0 = result.summary["diagnostics"]["volume_initial"]
+    return {"scene": scene_name, "constraint": constraint, "dx": dx, "particles": setup.n_fluid,
+            "steps": result.summary["steps"], "dt": result.summary["dt"], "wall_time_s": wall,
+            "time": [h["time"] for h in result.history],
+            "volume_drift": [h["volume_last"] / v0 - 1.0 for h in result.history],
+            "max_compression": [h["max_compression"] for h in result.history]}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--dtype", default="float64", choices=("float32", "float64"))
+    ap.add_argument("--small", action="store_true")
+    ap.add_argument("--out", type=Path, default=HERE / "results")
+    args = ap.parse_args(argv)
+    import jax
+
+    if args.dtype == "float64":
+        jax.config.update("jax_enable_x64", True)
+    cases = [("hydrostatic", 0.1, 0.2 if args.small else 2.0), ("dam_break", 0.2 if args.small else 0.1,
+                                                                  0.1 if args.small else 0.6)]
+    runs = []
+    for scene, dx, t_end in cases:
+        for constraint in ("velocity", "position"):
+            r = run(scene, dx, t_end, constraint, args.dtype)
+            runs.append(r)
+            print(f"{scene} dx={dx} {constraint}: volume drift at t={r['time'][-1]:.2f} s {r['volume_drift'][-1]:+.2e}, "
+                  f"max compression {max(r['max_compression']):.2e}, {r['steps']} steps in {r['wall_time_s']:.1f} s",
+                  flush=True)
+    args.out.mkdir(parents=True, exist_ok=True)
+    stem = args.out / "constraint_drift"
+    Path(f"{stem}.json").write_text(json.dumps({"dtype": args.dtype, "runs": runs}, indent=1))
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(cases), figsize=(5 * len(cases), 3.8))
+    for ax, (scene, _, _) in zip(axes, cases):
+        for r in runs:
+            if r["scene"] == scene:
+                ax.plot(r["time"], [100 * d for d in r["volume_drift"]], label=f"{r['constraint']} ({r['particles']})")
+        ax.set(xlabel="t (s)", ylabel="fluid volume drift (%)", title=scene)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(f"{stem}.png", dpi=120)
+    print(f"wrote {stem}.json and .png")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

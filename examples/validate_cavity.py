@@ -1,0 +1,136 @@
+"""Lid-driven cavity validation: centreline velocities against Ghia, Ghia & Shin (1982).
+
+Runs ``cavity_re100`` or ``cavity_re1000`` (unit box, lid speed 1 at y = 1, no-slip walls with
+Morris's extrapolated wall velocity) with the chosen method to ``--t-end`` and compares, at the
+last frame,
+
+* u(y) along the vertical centreline x = 0.5 with Ghia's Table I,
+* v(x) along the horizontal centreline y = 0.5 with Ghia's Table II,
+
+the SPH values taken by Shepard interpolation :math:`\\phi(p) = \\sum_b V_b \\phi_b W(p - x_b) /
+\\sum_b V_b W(p - x_b)` of the fluid particles at Ghia's points. Error: the L-infinity difference
+divided by the lid speed. Steadiness is reported as the change of the centreline profiles over
+the last ``--window`` seconds.
+
+One command per run: ``vsph run cavity_re100 --method wcsph``. Writes
+``examples/results/validate_cavity_<scene>_<method>.json`` and ``.png``; ``--small`` runs a
+coarse box for a short time (for the test suite; no tolerance then).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+REFDATA = HERE.parent.parent / "shared" / "refdata"
+
+
+def ghia(re):
+    col = {100: 1, 400: 2, 1000: 3}[re]
+    out = []
+    for name in ("ldc_ghia1982_u_vertical_centerline.csv", "ldc_ghia1982_v_horizontal_centerline.csv"):
+        rows = [r for r in (REFDATA / name).read_text().splitlines() if r and not r.startswith("#")][1:]
+        table = np.array([[float(v) for v in r.split(",")] for r in rows])
+        out.append(table[:, [0, col]])
+    return out
+
+
+def shepard(points, x, values, volume, h, kernel):
+    import jax.numpy as jnp
+
+    d = points[:, None, :] - x[None, :, :]
+    w = np.asarray(kernel(jnp.asarray(np.linalg.norm(d, axis=-1)), h))
+    weights = w * volume[None, :]
+    return (weights @ values) / np.maximum(weights.sum(axis=1), 1e-300)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scene", default="cavity_re100", choices=("cavity_re100", "cavity_re1000"))
+    ap.add_argument("--method", default="wcsph", choices=("wcsph", "isph"))
+    ap.add_argument("--dx", type=float, default=None, help="spacing (scene default 1/50)")
+    ap.add_argument("--t-end", type=float, default=None, help="s (scene default)")
+    ap.add_argument("--window", type=float, default=1.0, help="s over which steadiness is measured")
+    ap.add_argument("--dtype", default="float32", choices=("float32", "float64"))
+    ap.add_argument("--tolerance", type=float, default=None, help="exit 1 if the L-inf error / U exceeds it")
+    ap.add_argument("--small", action="store_true", help="dx = 1/20 to t = 0.5 s")
+    ap.add_argument("--out", type=Path, default=HERE / "results")
+    args = ap.parse_args(argv)
+    import jax.numpy as jnp
+
+    from vsph_jax import scenes
+    from vsph_jax.driver import simulate
+
+    base = scenes.preset(args.scene)
+    dx = args.dx if args.dx is not None else (1 / 20 if args.small else base.dx)
+    t_end = args.t_end if args.t_end is not None else (0.5 if args.small else base.t_end)
+    if not dx > 0 or not t_end > 0 or not args.window > 0:
+        ap.error(f"--dx {dx}, --t-end {t_end}, --window {args.window}: expected positive numbers")
+    window = min(args.window, t_end)
+    scene = scenes.apply_overrides(base, {"dx": str(dx), "t_end": str(t_end), "frame_interval": str(window)})
+    setup = scenes.build(scene, dtype=getattr(jnp, args.dtype), method=args.method)
+    model = setup.system.model
+    u_ghia, v_ghia = ghia(100 if args.scene.endswith("100") else 1000)
+    frames = []
+
+    def on_frame(_, f):
+        fluid = f["kind"] == 0
+        x, v = f["position"][fluid].astype(np.float64), f["velocity"][fluid].astype(np.float64)
+        vol = (np.asarray(setup.system.particles.mass)[fluid] / f["density"][fluid]).astype(np.float64)
+        pu = np.stack([np.full(len(u_ghia), 0.5), u_ghia[:, 0]], -1)
+        pv = np.stack([v_ghia[:, 0], np.full(len(v_ghia), 0.5)], -1)
+        frames.append((float(f["time"]), shepard(pu, x, v[:, 0], vol, float(model.h), model.kernel),
+                       shepard(pv, x, v[:, 1], vol, float(model.h), model.kernel)))
+
+    t0 = time.perf_counter()
+    result = simulate(setup, method=args.method, on_frame=on_frame)
+    wall = time.perf_counter() - t0
+    t, u, v = frames[-1]
+    lid = float(np.linalg.norm(base.lid_velocity))
+    inner_u = (u_ghia[:, 0] > 0) & (u_ghia[:, 0] < 1)  # the wall points are boundary values, not solved
+    inner_v = (v_ghia[:, 0] > 0) & (v_ghia[:, 0] < 1)
+    err_u = float(np.max(np.abs(u - u_ghia[:, 1])[inner_u]) / lid)
+    err_v = float(np.max(np.abs(v - v_ghia[:, 1])[inner_v]) / lid)
+    change = None
+    if len(frames) >= 2:
+        _, u0, v0 = frames[-2]
+        change = float(max(np.max(np.abs(u - u0)), np.max(np.abs(v - v0))) / lid)
+    report = {"scene": args.scene, "method": args.method, "dtype": args.dtype, "dx": dx, "t_end": t_end,
+              "particles": setup.n_fluid, "steps": result.summary["steps"], "dt": result.summary["dt"],
+              "wall_time_s": wall, "linf_u_over_lid": err_u, "linf_v_over_lid": err_v,
+              "profile_change_over_window": change, "window_s": window,
+              "u": {"y": u_ghia[:, 0].tolist(), "sph": u.tolist(), "ghia": u_ghia[:, 1].tolist()},
+              "v": {"x": v_ghia[:, 0].tolist(), "sph": v.tolist(), "ghia": v_ghia[:, 1].tolist()}}
+    args.out.mkdir(parents=True, exist_ok=True)
+    stem = args.out / f"validate_cavity_{args.scene}_{args.method}"
+    Path(f"{stem}.json").write_text(json.dumps(report, indent=1))
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 4))
+    a1.plot(u, u_ghia[:, 0], "-", label=f"vsph_jax {args.method} (t = {t:.1f} s)")
+    a1.plot(u_ghia[:, 1], u_ghia[:, 0], "ks", mfc="none", label="Ghia et al. 1982")
+    a1.set(xlabel="u", ylabel="y", title="u on x = 0.5")
+    a2.plot(v_ghia[:, 0], v, "-", label=f"vsph_jax {args.method}")
+    a2.plot(v_ghia[:, 0], v_ghia[:, 1], "ks", mfc="none", label="Ghia et al. 1982")
+    a2.set(xlabel="x", ylabel="v", title="v on y = 0.5")
+    a1.legend(fontsize=8)
+    fig.suptitle(f"{args.scene}, {setup.n_fluid} particles: L-inf/U = {err_u:.3f} (u), {err_v:.3f} (v)")
+    fig.tight_layout()
+    fig.savefig(f"{stem}.png", dpi=120)
+    print(f"t = {t:.2f} s: L-inf error / U: u {err_u:.4f}, v {err_v:.4f}; change over the last {window} s: {change}; "
+          f"{result.summary['steps']} steps in {wall:.1f} s; wrote {stem}.json and .png")
+    if args.tolerance is not None and max(err_u, err_v) > args.tolerance:
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,46 @@
+"""The validation scripts of examples/ at their small size (each must run and meet its own check).
+
+The full-size results are committed under examples/results/ and quoted in README.md.
+"""
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+
+
+def _script(name):
+    spec = importlib.util.spec_from_file_location(name, EXAMPLES / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_poiseuille_small_meets_tolerance(tmp_path):
+    assert _script("validate_poiseuille").main(["--small", "--out", str(tmp_path)]) == 0
+    report = json.loads((tmp_path / "validate_poiseuille_wcsph.json").read_text())
+    assert report["max_error"] <= report["tolerance"]
+    assert report["series_vs_refdata_max_abs"] is None or report["series_vs_refdata_max_abs"] < 1e-5
+    assert (tmp_path / "validate_poiseuille_wcsph.png").stat().st_size > 1000
+
+
+def test_dam_break_small_front(tmp_path):
+    assert _script("validate_dam_break").main(["--small", "--out", str(tmp_path)]) == 0
+    report = json.loads((tmp_path / "validate_dam_break_isph.json").read_text())
+    finest = report["runs"][-1]
+    assert finest["front_vs_martin_moyce"]["max_abs"] < 0.2  # coarse (dx = a/10) and short (T <= 1.3)
+    assert "front_vs_finest_max_abs_rel" in report["runs"][0]
+
+
+def test_cavity_small_runs(tmp_path):
+    assert _script("validate_cavity").main(["--small", "--out", str(tmp_path)]) == 0
+    report = json.loads((tmp_path / "validate_cavity_cavity_re100_wcsph.json").read_text())
+    assert len(report["u"]["sph"]) == len(report["u"]["ghia"])
+    assert all(abs(u) <= 1.5 for u in report["u"]["sph"])  # bounded by the lid speed (with margin)
+
+
+@pytest.mark.slow
+def test_constraint_drift_small(tmp_path):
+    assert _script("constraint_drift").main(["--small", "--out", str(tmp_path)]) == 0
