@@ -30,15 +30,27 @@ def run(scene_name, dx, t_end, constraint, dtype):
     scene = scenes.apply_overrides(scenes.preset(scene_name), {"dx": str(dx), "t_end": str(t_end),
                                                               "frame_interval": str(t_end)})
     setup = scenes.build(scene, dtype=getattr(jnp, dtype), method="isph")
+    from vsph_jax.driver import SimulationError
+
+    history = []
+
+    def on_chunk(h):
+        history.append(h)
+
     t0 = time.perf_counter()
-    result = simulate(setup, method="isph", max_chunk=20, projection_options={"constraint": constraint})
+    failure = None
+    try:
+        simulate(setup, method="isph", max_chunk=20, projection_options={"constraint": constraint},
+                 on_chunk=on_chunk)
+    except SimulationError as err:  # a failing form is a result: record how and when
+        failure = {"reason": err.reason, "step": err.step, "time": err.time, "particle": err.particle}
     wall = time.perf_counter() - t0
-    v0 = result.summary["diagnostics"]["volume_initial"]
+    v0 = history[0]["volume_initial"] if history else None
     return {"scene": scene_name, "constraint": constraint, "dx": dx, "particles": setup.n_fluid,
-            "steps": result.summary["steps"], "dt": result.summary["dt"], "wall_time_s": wall,
-            "time": [h["time"] for h in result.history],
-            "volume_drift": [h["volume_last"] / v0 - 1.0 for h in result.history],
-            "max_compression": [h["max_compression"] for h in result.history]}
+            "wall_time_s": wall, "failure": failure,
+            "time": [h["time"] for h in history],
+            "volume_drift": [h["volume_last"] / v0 - 1.0 for h in history],
+            "max_compression": [h["max_compression"] for h in history]}
 
 
 def main(argv=None):
@@ -58,9 +70,12 @@ def main(argv=None):
         for constraint in ("velocity", "position"):
             r = run(scene, dx, t_end, constraint, args.dtype)
             runs.append(r)
-            print(f"{scene} dx={dx} {constraint}: volume drift at t={r['time'][-1]:.2f} s {r['volume_drift'][-1]:+.2e}, "
-                  f"max compression {max(r['max_compression']):.2e}, {r['steps']} steps in {r['wall_time_s']:.1f} s",
-                  flush=True)
+            if r["time"]:
+                print(f"{scene} dx={dx} {constraint}: volume drift at t={r['time'][-1]:.2f} s "
+                      f"{r['volume_drift'][-1]:+.2e}, max compression {max(r['max_compression']):.2e}, "
+                      f"{r['wall_time_s']:.1f} s", flush=True)
+            if r["failure"]:
+                print(f"{scene} dx={dx} {constraint}: FAILED {r['failure']}", flush=True)
     args.out.mkdir(parents=True, exist_ok=True)
     stem = args.out / "constraint_drift"
     Path(f"{stem}.json").write_text(json.dumps({"dtype": args.dtype, "runs": runs}, indent=1))

@@ -41,6 +41,18 @@ def test_cavity_small_runs(tmp_path):
     assert all(abs(u) <= 1.5 for u in report["u"]["sph"])  # bounded by the lid speed (with margin)
 
 
+def test_taylor_green_small_records_each_method(tmp_path):
+    assert _script("validate_taylor_green").main(["--small", "--out", str(tmp_path)]) == 0
+    report = json.loads((tmp_path / "validate_taylor_green.json").read_text())
+    assert {r["method"] for r in report["runs"]} == {"wcsph", "isph"}
+    for r in report["runs"]:
+        assert r["frames"][0]["l2_error"] < 1e-5  # the initial field is the analytic one
+        assert r["failure"] is not None or r["frames"][-1]["time"] > 0.19  # ran to the end or says why
+
+
 @pytest.mark.slow
 def test_constraint_drift_small(tmp_path):
     assert _script("constraint_drift").main(["--small", "--out", str(tmp_path)]) == 0
+    report = json.loads((tmp_path / "constraint_drift.json").read_text())
+    velocity = [r for r in report["runs"] if r["constraint"] == "velocity"]
+    assert all(r["failure"] is None and abs(r["volume_drift"][-1]) < 0.01 for r in velocity)

@@ -206,6 +206,7 @@ def simulate(
     checkpoint_every: int | None = None,
     on_checkpoint=None,
     resume: Checkpoint | None = None,
+    on_chunk=None,
 ) -> RunResult:
     """Run a built scene to ``t_end``.
 
@@ -217,6 +218,9 @@ def simulate(
         nbrs: an already allocated neighbour list (e.g. a deliberately small one); its
             format then overrides ``neighbor_format``.
         on_frame: ``callback(index, frame_dict)`` at t = 0 and every frame interval.
+        on_chunk: ``callback(entry)`` after every accepted chunk with its summary (time, max speed,
+            compression, volume, solver residual, ...; ``volume_initial`` too), so a caller keeps
+            the history of a run that fails later.
         progress: show a progress bar (simulated time, steps/s, max |v|).
         state, system: start from these instead of the setup's.
         projection_options: keyword arguments of :func:`vsph_jax.projection.fractional_step`
@@ -365,7 +369,11 @@ def simulate(
                 raise SimulationError(
                     f"neighbour list still overflows after {MAX_REALLOCATIONS} reallocations of the same chunk "
                     f"(capacity {capacity})", int(s.step), float(s.time), last_good_state=s)
-            grow = tries * max(4, capacity // 4)
+            # jax-md's extra_capacity is per particle (a sparse list adds N times it, and the cell list
+            # grows by it too): grow by a quarter of the per-particle capacity. Passing the sparse
+            # list's total here once asked jax-md for 1e10 slots (Taylor-Green, projection, 50 x 50).
+            per_particle = capacity if format_of(nb) == "dense" else max(1, capacity // s.position.shape[0])
+            grow = tries * max(4, per_particle // 4)
             nb = search.allocate(s.position, extra_capacity=grow)
             log.warning("neighbour list overflowed in the chunk from step %d (t = %.6g); reallocated "
                         "(capacity %d -> %d) and redid the chunk", int(s.step), float(s.time), capacity,
@@ -443,6 +451,8 @@ def simulate(
             if level:
                 entry["halvings"] = level
             history.append(entry)
+            if on_chunk is not None:
+                on_chunk({**entry, "volume_initial": counters["volume_initial"]})
             if bar is not None:
                 bar.update(float(state.time) - bar.n)
                 bar.set_postfix_str(f"{counters['steps'] / max(timing['run'], 1e-9):.0f} steps/s, "

@@ -68,8 +68,13 @@ Boundary conditions (all from the same Lagrangian):
 Beyond the paper, ``constraint="position"`` enforces eq. (20) itself,
 :math:`J^{n+1}_a + J^n_a = 2`, by Newton iterations whose linear step is the same CG solve
 (the operator at :math:`x_n` approximates the Jacobian :math:`\partial J^{n+1}/\partial\Delta P =
-\tfrac{\rho_0 \Delta t}{m} A`); it stops the density drift that the velocity-level form lets
-accumulate.
+\tfrac{\rho_0 \Delta t}{m} A`); it is meant to stop the density drift that the velocity-level form lets
+accumulate. Measured (``examples/constraint_drift.py``): it does not converge here. On the
+hydrostatic tank at H/dx = 10 its residual |J^{n+1} + J^n - 2| grows from 3e-4 to 0.4 within eight
+steps with 1, 3 or 6 Newton iterations (the stabilised Jacobian cannot act on the checkerboard
+part of the residual, and the exact per-particle constraint locks the lattice); the velocity level
+is the working form. The same happened with SHAKE (the multiplier acting fully in the step and
+J(x^{n+1}) = 1) on the Taylor-Green vortex; experiments on branch ``issue3-experiments``.
 
 References:
     Kulasegaram & Bonet, sections 4-5, eqs. (16)-(20), (23)-(42); Cummins & Rudman (1999) and

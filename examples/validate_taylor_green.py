@@ -1,0 +1,106 @@
+"""Taylor-Green vortex validation: max-velocity decay and L2 velocity error against the analytic solution.
+
+Periodic unit box, U = 1, Re = 100: u = -U e^{bt} cos kx sin ky, v = U e^{bt} sin kx cos ky,
+b = -8 pi^2 / Re. For each method and resolution the script records, at every frame, the error of
+the maximum speed against e^{bt} and the L2 velocity error relative to the analytic field, up to
+``--t-end``. A run that fails (the solver's own fault detection: NaN, density error, CG not
+converging) is a result: its time and reason are recorded and the script goes on.
+
+One command per run: ``vsph run taylor_green --method wcsph --dx 0.02``. Writes
+``examples/results/validate_taylor_green.json`` and ``.png``; ``--small`` runs 20 x 20 to t = 0.2.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+
+
+def run(method, n, t_end, dtype):
+    import jax.numpy as jnp
+
+    from vsph_jax import scenes
+    from vsph_jax.driver import SimulationError, simulate
+
+    scene = scenes.apply_overrides(scenes.preset("taylor_green"), {"dx": str(1.0 / n), "t_end": str(t_end),
+                                                                  "frame_interval": str(min(0.1, t_end))})
+    setup = scenes.build(scene, dtype=getattr(jnp, dtype), method=method)
+    re = scene.reference_speed * 1.0 / scene.viscosity
+    rows = []
+
+    def on_frame(_, f):
+        t = float(f["time"])
+        x, v = f["position"].astype(np.float64), f["velocity"].astype(np.float64)
+        decay = math.exp(-8 * math.pi**2 * t / re)
+        k = 2 * math.pi
+        ux = -decay * np.cos(k * x[:, 0]) * np.sin(k * x[:, 1])
+        uy = decay * np.sin(k * x[:, 0]) * np.cos(k * x[:, 1])
+        l2 = math.sqrt(np.mean((v[:, 0] - ux) ** 2 + (v[:, 1] - uy) ** 2) / np.mean(ux**2 + uy**2))
+        vmax = float(np.max(np.linalg.norm(v, axis=1)))
+        rows.append({"time": t, "max_speed_error": vmax / decay - 1.0, "l2_error": l2})
+
+    t0 = time.perf_counter()
+    failure = None
+    try:
+        simulate(setup, method=method, on_frame=on_frame)
+    except SimulationError as err:
+        failure = {"reason": err.reason, "step": err.step, "time": err.time}
+    return {"method": method, "n": n, "particles": setup.n_fluid, "wall_time_s": time.perf_counter() - t0,
+            "failure": failure, "frames": rows,
+            "max_abs_speed_error": max((abs(r["max_speed_error"]) for r in rows), default=None)}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--methods", nargs="+", default=["wcsph", "isph"], choices=("wcsph", "isph"))
+    ap.add_argument("--n", type=int, nargs="+", default=[50, 100], help="particles per side")
+    ap.add_argument("--t-end", type=float, default=2.0)
+    ap.add_argument("--dtype", default="float32", choices=("float32", "float64"))
+    ap.add_argument("--small", action="store_true")
+    ap.add_argument("--out", type=Path, default=HERE / "results")
+    args = ap.parse_args(argv)
+    if args.small:
+        args.n, args.t_end = [20], 0.2
+    if any(n < 4 for n in args.n) or not args.t_end > 0:
+        ap.error(f"--n {args.n} --t-end {args.t_end}: expected n >= 4 and a positive end time")
+    runs = []
+    for method in args.methods:
+        for n in args.n:
+            r = run(method, n, args.t_end, args.dtype)
+            runs.append(r)
+            last = r["frames"][-1]
+            print(f"{method} {n}x{n}: up to t = {last['time']:.2f} max |speed error| {r['max_abs_speed_error']:.3f}, "
+                  f"L2 at the end {last['l2_error']:.3f}, failure {r['failure']}, {r['wall_time_s']:.1f} s", flush=True)
+    args.out.mkdir(parents=True, exist_ok=True)
+    stem = args.out / "validate_taylor_green"
+    Path(f"{stem}.json").write_text(json.dumps({"dtype": args.dtype, "t_end": args.t_end, "runs": runs}, indent=1))
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 4))
+    for r in runs:
+        t = [f["time"] for f in r["frames"]]
+        label = f"{r['method']} {r['n']}x{r['n']}" + (" (failed)" if r["failure"] else "")
+        a1.semilogy(t, [abs(f["max_speed_error"]) + 1e-6 for f in r["frames"]], label=label)
+        a2.semilogy(t, [f["l2_error"] + 1e-6 for f in r["frames"]], label=label)
+    a1.axhline(0.02, color="k", ls=":", lw=1)
+    a1.set(xlabel="t", ylabel="|max speed / e^{bt} - 1|", title="Taylor-Green, Re = 100")
+    a2.set(xlabel="t", ylabel="L2 velocity error (relative)")
+    a1.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(f"{stem}.png", dpi=120)
+    print(f"wrote {stem}.json and .png")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
