@@ -256,26 +256,38 @@ def density(position, system: System, pairs: Pairs) -> jax.Array:
                                  system.particles.density_offset)
 
 
-def constraint_density(position, system: System, pairs: Pairs) -> jax.Array:
+def constraint_density(position, system: System, pairs: Pairs, frozen_position=None) -> jax.Array:
     """Summation density whose derivatives ignore wall-wall pairs (the projection's density).
 
     Its value equals :func:`density`. Wall-wall pairs depend on no degree of freedom; their
-    contribution is held constant (``stop_gradient``), so the density *rate* of a wall
-    particle counts only its fluid neighbours, and the relative motion of a moving lid and
-    the fixed side walls stays out of the incompressibility constraint (eq. 36).
+    contribution is held constant, so the density *rate* of a wall particle counts only its fluid
+    neighbours, and the relative motion of a moving lid and the fixed side walls stays out of the
+    incompressibility constraint (eq. 36).
+
+    ``frozen_position``: where the wall-wall pairs are evaluated. ``None`` evaluates them at
+    ``position`` under ``stop_gradient``, which also stops every *outer* derivative of them (with
+    respect to h, or to wall positions through a rollout). A caller that takes the inner
+    derivative with respect to ``position`` passes the same array again here: the value is the
+    same, the derivative with respect to ``position`` still ignores wall-wall pairs, and the
+    derivatives with respect to everything else are exact (``tests/test_rollout.py``).
     """
     model = system.model
     geom = pair_geometry(position, pairs, system.space, model.kernel, model.h)
     fluid = system.particles.fluid
     wall_wall = ~(pairs.of_i(fluid) | pairs.of_j(fluid))
     w = jnp.where(geom.mask, model.kernel(geom.r, model.h), 0.0)
-    w = jnp.where(wall_wall, jax.lax.stop_gradient(w), w)
+    if frozen_position is None:
+        w_ww = jax.lax.stop_gradient(w)
+    else:
+        frozen = pair_geometry(frozen_position, pairs, system.space, model.kernel, model.h)
+        w_ww = jnp.where(frozen.mask, model.kernel(frozen.r, model.h), 0.0)
+    w = jnp.where(wall_wall, w_ww, w)
     mass = system.particles.mass
     rho = mass * model.kernel(jnp.zeros((), mass.dtype), model.h) + pairs.sum_over_j(w * pairs.of_j(mass))
     return rho + system.particles.density_offset
 
 
-def pressure_energy(position, pressure_half, system: System, pairs: Pairs) -> jax.Array:
+def pressure_energy(position, pressure_half, system: System, pairs: Pairs, frozen_position=None) -> jax.Array:
     r"""The position-dependent pressure terms of eq. (23) at step n, as a potential.
 
     In eq. (23) the term :math:`-\sum_a \tfrac12 p_a (J^{n+1}_a + J^n_a - 2) V^0_a`
@@ -288,10 +300,11 @@ def pressure_energy(position, pressure_half, system: System, pairs: Pairs) -> ja
         J_a = \rho_0/\rho_a ,
 
     so the pressure force is :math:`-\nabla\Pi_P = \nabla_x \sum_a \bar P_a m_a/\rho_a`
-    (eq. 31); ``pressure_half`` is :math:`\bar P`.
+    (eq. 31); ``pressure_half`` is :math:`\bar P`. ``frozen_position``: see
+    :func:`constraint_density`.
     """
     rho0 = system.model.rest_density
-    rho = constraint_density(position, system, pairs)
+    rho = constraint_density(position, system, pairs, frozen_position)
     J = rho0 / rho
     return -jnp.sum(pressure_half * system.particles.mass / rho0 * (J - 1.0))
 

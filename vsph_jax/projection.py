@@ -276,7 +276,7 @@ def compliance(system: System, dt):
 
 
 def pressure_system(position, system: System, pairs, dt, free_surface_threshold, stabilization=0.0) -> PressureSystem:
-    rho_fn = lambda x: constraint_density(x, system, pairs)  # noqa: E731
+    rho_fn = lambda x: constraint_density(x, system, pairs, position)  # noqa: E731
     rho, jvp_fn = jax.linearize(rho_fn, position)
     vjp_fn = jax.linear_transpose(jvp_fn, position)
     particles = system.particles
@@ -391,7 +391,7 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
 
     def explicit_force(x, v, p, system, pairs, rho):
         def potential(y):
-            return external_energy(y, system) + pressure_energy(y, p, system, pairs)
+            return external_energy(y, system) + pressure_energy(y, p, system, pairs, x)
 
         force = -jax.grad(potential)(x)
         if system.model.dissipation:
@@ -461,7 +461,7 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
             for _ in range(newton_iterations):
                 v_new = jnp.where(fluid, v_tilde + 0.5 * dt * ps.pressure_acceleration(ps.expand(dp)), v)
                 x_new = system.space.shift(x, dt * v_new)
-                j_new = rho0 / constraint_density(x_new, system, pairs)
+                j_new = rho0 / constraint_density(x_new, system, pairs, x_new)
                 resid = ps.restrict(to_rate * (j_new + j_n - 2.0)) + ps.compliance * (ps.expand(p_old) + dp)
                 delta, info = solve(-resid)
                 dp = dp + delta

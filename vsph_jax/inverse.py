@@ -1,0 +1,311 @@
+r"""Inverse problems: which parameters can be differentiated, losses of rollouts, an optax loop.
+
+Contract:
+    * A :class:`Parameter` is a lens on ``(state, system)``: ``get`` reads a value, ``set``
+      returns a new ``(state, system)`` with it replaced (``eqx.tree_at``, nothing is mutated).
+      Every one of them is an array leaf, so ``jax.grad`` of a rollout loss with respect to it
+      is exact (``tests/test_rollout.py`` checks them against finite differences):
+
+      ==========================  ==============================================================
+      :class:`InitialPosition`     x^0 of every particle, (N, d)
+      :class:`InitialVelocity`     v^{-1/2} of every particle, (N, d) (fluid: the staggered start
+                                   velocity; walls: their prescribed velocity)
+      :class:`WallVelocity`        one (d,) velocity given to the wall particles of a mask
+                                   (a lid, a paddle; walls move with it)
+      :class:`Viscosity`           kinematic viscosity of :class:`~vsph_jax.lagrangian.MorrisViscosity`
+      :class:`ArtificialViscosity` Monaghan's alpha
+      :class:`Gravity`             the body acceleration vector g, (d,)
+      :class:`BodyForce`           one component of g (e.g. the Poiseuille driving force)
+      :class:`BulkModulus`         Tait's B or the quadratic energy's k (explicit scheme; the
+                                   projection's finite-k option too)
+      :class:`RestDensity`         rho_0 (particle masses are kept: the fluid starts off rest)
+      :class:`SmoothingLength`     h (the neighbour cutoff is static: keep :math:`2|\Delta h|`
+                                   below the skin; the run's skin is 0.3 h or 0.6 h)
+      ==========================  ==============================================================
+
+    * :func:`fit` runs an optax optimiser on ``loss(rollout(apply(theta)))``, with the host-side
+      neighbour-list rule of :func:`vsph_jax.rollout.run` at every iteration: a list that
+      overflows at the current parameters is reallocated and the iteration redone.
+
+References:
+    Kulasegaram & Bonet (the model whose parameters these are); Holl, Koltun & Thuerey,
+    *Learning to control PDEs with differentiable physics* (2020) for control by gradients
+    through a simulator; optax (DeepMind, 2020).
+"""
+from __future__ import annotations
+
+import abc
+import time as _time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .lagrangian import ArtificialViscosity as _AV
+from .lagrangian import MorrisViscosity, QuadraticEnergy, System, TaitEnergy
+from .neighbors import NeighborSearch
+from .particles import State
+from .rollout import MAX_REALLOCATIONS, RolloutError, Trajectory, _grow, check
+
+__all__ = ["Parameter", "InitialPosition", "InitialVelocity", "WallVelocity", "Viscosity", "ArtificialViscosity",
+           "Gravity", "BodyForce", "BulkModulus", "RestDensity", "SmoothingLength", "apply", "FitResult", "fit",
+           "soft_front"]
+
+
+class Parameter(eqx.Module):
+    """A differentiable quantity of ``(state, system)`` (abstract)."""
+
+    @abc.abstractmethod
+    def get(self, state: State, system: System) -> jax.Array:
+        ...
+
+    @abc.abstractmethod
+    def set(self, state: State, system: System, value) -> tuple[State, System]:
+        ...
+
+
+def _dissipation_index(system: System, kind, name: str) -> int:
+    for k, term in enumerate(system.model.dissipation):
+        if isinstance(term, kind):
+            return k
+    raise ValueError(f"parameter {name}: the model has no {kind.__name__} term (dissipation="
+                     f"{tuple(type(t).__name__ for t in system.model.dissipation)}); build the scene with a "
+                     f"non-zero coefficient")
+
+
+class InitialPosition(Parameter):
+    def get(self, state, system):
+        return state.position
+
+    def set(self, state, system, value):
+        return eqx.tree_at(lambda s: s.position, state, jnp.asarray(value, state.position.dtype)), system
+
+
+class InitialVelocity(Parameter):
+    def get(self, state, system):
+        return state.velocity
+
+    def set(self, state, system, value):
+        return eqx.tree_at(lambda s: s.velocity, state, jnp.asarray(value, state.velocity.dtype)), system
+
+
+class WallVelocity(Parameter):
+    """One velocity (d,) for the wall particles selected by ``mask`` (N,) (default: all walls)."""
+
+    mask: jax.Array | None = None
+
+    def _mask(self, system):
+        return system.particles.wall if self.mask is None else jnp.asarray(self.mask) & system.particles.wall
+
+    def get(self, state, system):
+        m = self._mask(system)
+        return jnp.sum(jnp.where(m[:, None], state.velocity, 0.0), axis=0) / jnp.maximum(jnp.sum(m), 1)
+
+    def set(self, state, system, value):
+        m = self._mask(system)
+        value = jnp.asarray(value, state.velocity.dtype)
+        if value.shape != state.velocity.shape[1:]:
+            raise ValueError(f"WallVelocity: value must have shape {state.velocity.shape[1:]}, got {value.shape}")
+        v = jnp.where(m[:, None], value[None, :], state.velocity)
+        return eqx.tree_at(lambda s: s.velocity, state, v), system
+
+
+class Viscosity(Parameter):
+    """Kinematic viscosity nu of the Morris term (Rayleigh function of lagrangian.py)."""
+
+    def get(self, state, system):
+        return system.model.dissipation[_dissipation_index(system, MorrisViscosity, "Viscosity")].viscosity
+
+    def set(self, state, system, value):
+        k = _dissipation_index(system, MorrisViscosity, "Viscosity")
+        old = system.model.dissipation[k].viscosity
+        return state, eqx.tree_at(lambda s: s.model.dissipation[k].viscosity, system, jnp.asarray(value, old.dtype))
+
+
+class ArtificialViscosity(Parameter):
+    """Monaghan's alpha."""
+
+    def get(self, state, system):
+        return system.model.dissipation[_dissipation_index(system, _AV, "ArtificialViscosity")].alpha
+
+    def set(self, state, system, value):
+        k = _dissipation_index(system, _AV, "ArtificialViscosity")
+        old = system.model.dissipation[k].alpha
+        return state, eqx.tree_at(lambda s: s.model.dissipation[k].alpha, system, jnp.asarray(value, old.dtype))
+
+
+def _gravity(system, name):
+    if system.model.gravity is None:
+        raise ValueError(f"parameter {name}: the model has no body force (gravity=None); give the scene a "
+                         f"gravity vector (zeros will do)")
+    return system.model.gravity
+
+
+class Gravity(Parameter):
+    """The body acceleration vector g (d,)."""
+
+    def get(self, state, system):
+        return _gravity(system, "Gravity")
+
+    def set(self, state, system, value):
+        old = _gravity(system, "Gravity")
+        value = jnp.asarray(value, old.dtype)
+        if value.shape != old.shape:
+            raise ValueError(f"Gravity: value must have shape {old.shape}, got {value.shape}")
+        return state, eqx.tree_at(lambda s: s.model.gravity, system, value)
+
+
+class BodyForce(Parameter):
+    """Component ``axis`` of the body acceleration (a driving pressure gradient per unit mass)."""
+
+    axis: int = eqx.field(static=True, default=0)
+
+    def get(self, state, system):
+        return _gravity(system, "BodyForce")[self.axis]
+
+    def set(self, state, system, value):
+        old = _gravity(system, "BodyForce")
+        if not -old.shape[0] <= self.axis < old.shape[0]:
+            raise ValueError(f"BodyForce: axis={self.axis} out of range for dimension {old.shape[0]}")
+        return state, eqx.tree_at(lambda s: s.model.gravity, system, old.at[self.axis].set(value))
+
+
+class BulkModulus(Parameter):
+    """Tait's stiffness B or the quadratic energy's bulk modulus k.
+
+    The artificial viscosity's sound speed is a separate leaf and is not changed.
+    """
+
+    def _where(self, system):
+        vol = system.model.volumetric
+        if isinstance(vol, TaitEnergy):
+            return lambda s: s.model.volumetric.stiffness
+        if isinstance(vol, QuadraticEnergy):
+            return lambda s: s.model.volumetric.bulk_modulus
+        raise ValueError(f"BulkModulus: the model's volumetric energy is {type(vol).__name__ if vol else None}; "
+                         f"an incompressible projection (volumetric=None) has no bulk modulus")
+
+    def get(self, state, system):
+        return self._where(system)(system)
+
+    def set(self, state, system, value):
+        where = self._where(system)
+        return state, eqx.tree_at(where, system, jnp.asarray(value, where(system).dtype))
+
+
+class RestDensity(Parameter):
+    def get(self, state, system):
+        return system.model.rest_density
+
+    def set(self, state, system, value):
+        return state, eqx.tree_at(lambda s: s.model.rest_density, system,
+                                  jnp.asarray(value, system.model.rest_density.dtype))
+
+
+class SmoothingLength(Parameter):
+    def get(self, state, system):
+        return system.model.h
+
+    def set(self, state, system, value):
+        return state, eqx.tree_at(lambda s: s.model.h, system, jnp.asarray(value, system.model.h.dtype))
+
+
+def apply(parameters, values, state: State, system: System):
+    """Set several parameters at once: ``parameters`` and ``values`` are dicts with the same keys."""
+    if set(parameters) != set(values):
+        raise ValueError(f"apply: parameters {sorted(parameters)} and values {sorted(values)} differ")
+    for key in parameters:
+        state, system = parameters[key].set(state, system, values[key])
+    return state, system
+
+
+def soft_front(position, mask, sharpness, axis=0):
+    r"""A smooth surge-front position: the soft maximum of :math:`x` over the particles of ``mask``,
+
+    .. math:: x_f = \frac{1}{\beta}\log\sum_{a\in\text{mask}} e^{\beta x_a},
+
+    with sharpness :math:`\beta` (1/length; about 1/dx). The hard maximum has a gradient only
+    through the one leading particle, and that particle changes from step to step and from
+    parameter to parameter, so a loss of hard front positions is piecewise and noisy; the soft
+    maximum averages the leading few particles and is smooth. It exceeds the maximum by at most
+    :math:`\log(N)/\beta`.
+    """
+    x = position[:, axis]
+    z = jnp.where(mask, sharpness * x, -jnp.inf)
+    return jax.nn.logsumexp(z) / sharpness
+
+
+@dataclass
+class FitResult:
+    theta: object
+    history: list = field(default_factory=list)
+    nbrs: object = None
+    wall_time_s: float = 0.0
+
+
+def fit(rollout_fn: Callable, apply_fn: Callable, loss_fn: Callable, theta, state: State, system: System, dt,
+        search: NeighborSearch, optimizer, iterations: int, callback: Callable | None = None,
+        extra_capacity: int = 0, check_solver: bool = False, tol_loss: float | None = None) -> FitResult:
+    r"""Minimise ``loss_fn(rollout_fn(*apply_fn(theta, state, system), nbrs, dt), theta)`` with optax.
+
+    Args:
+        rollout_fn: from :func:`vsph_jax.rollout.rollout`.
+        apply_fn: ``apply_fn(theta, state, system) -> (state, system)`` (e.g. with
+            :class:`Parameter` lenses; a transform such as :math:`\nu = e^{\theta}` goes here).
+        loss_fn: ``loss_fn(trajectory, theta) -> scalar``.
+        theta: starting optimisation variables (a pytree of arrays).
+        optimizer: an ``optax.GradientTransformation``.
+        iterations: number of updates.
+        callback: ``callback(iteration, loss, theta)`` after each evaluation (e.g. print).
+        extra_capacity: neighbour-list head room beyond what the start needs.
+        check_solver: raise if a forward pressure solve missed its tolerance.
+        tol_loss: stop early when the loss falls below it.
+
+    Returns:
+        :class:`FitResult` with the final ``theta`` and a history of ``{"iteration", "loss",
+        "theta"}`` (theta as nested lists). Raises :class:`~vsph_jax.rollout.RolloutError` when a
+        rollout goes non-finite or the list cannot be made large enough.
+    """
+    if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 0:
+        raise ValueError(f"fit: iterations must be a non-negative integer, got iterations={iterations!r}")
+
+    def objective(th, nbrs):
+        s, sy = apply_fn(th, state, system)
+        traj = rollout_fn(s, nbrs, sy, dt)
+        return loss_fn(traj, th), traj
+
+    value_and_grad = jax.jit(jax.value_and_grad(objective, has_aux=True))
+
+    def allocate(th, extra):
+        s, _ = apply_fn(th, state, system)
+        return search.allocate(s.position, extra_capacity=extra)
+
+    t0 = _time.perf_counter()
+    nbrs = allocate(theta, extra_capacity)
+    opt_state = optimizer.init(theta)
+    history = []
+    for it in range(iterations + 1):
+        for retry in range(MAX_REALLOCATIONS + 1):
+            (loss, traj), grad = value_and_grad(theta, nbrs)
+            if not bool(traj.overflow):
+                break
+            if retry == MAX_REALLOCATIONS:
+                raise RolloutError(f"fit: neighbour list still overflows after {MAX_REALLOCATIONS} reallocations "
+                                   f"at iteration {it}")
+            nbrs = allocate(theta, extra_capacity + _grow(nbrs, retry + 1))
+        check(traj, check_solver=check_solver)
+        loss = float(loss)
+        if not np.isfinite(loss) or not all(bool(jnp.all(jnp.isfinite(g))) for g in jax.tree_util.tree_leaves(grad)):
+            raise RolloutError(f"fit: non-finite loss or gradient at iteration {it} (loss {loss})")
+        history.append({"iteration": it, "loss": loss,
+                        "theta": jax.tree_util.tree_map(lambda a: np.asarray(a).tolist(), theta)})
+        if callback is not None:
+            callback(it, loss, theta)
+        if it == iterations or (tol_loss is not None and loss < tol_loss):
+            break
+        updates, opt_state = optimizer.update(grad, opt_state, theta)
+        theta = jax.tree_util.tree_map(lambda a, u: a + u, theta, updates)
+    return FitResult(theta=theta, history=history, nbrs=nbrs, wall_time_s=_time.perf_counter() - t0)
