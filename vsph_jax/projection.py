@@ -149,7 +149,13 @@ class ConjugateGradient(LinearSolver):
             inv_d = jnp.where(diagonal > 0, 1.0 / jnp.where(diagonal > 0, diagonal, 1.0), 0.0)
             precond = lambda v: inv_d * v  # noqa: E731
         shifted = lambda v: operator(v) + self.regularization * diagonal * v  # noqa: E731
-        x, _ = jsl.cg(shifted, rhs, tol=self.tol, atol=self.tol * scale, maxiter=self.maxiter, M=precond)
+        # rows with a zero diagonal (e.g. a wall unknown with no fluid in reach) are zero rows: their
+        # value is 0 and, masked outside the solve, so is their adjoint (an adjoint right-hand side
+        # there would never converge and the preconditioned CG would break down into NaN)
+        active = diagonal > 0
+        x, _ = jsl.cg(shifted, jnp.where(active, rhs, 0.0), tol=self.tol, atol=self.tol * scale,
+                      maxiter=self.maxiter, M=precond)
+        x = jnp.where(active, x, 0.0)
         return x, _info(operator, x, rhs, self.tol, scale)
 
 

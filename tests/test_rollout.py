@@ -1,0 +1,349 @@
+"""Differentiable rollouts (issue 4): gradients against central finite differences for both
+methods, checkpointed against plain, forward against reverse mode, the implicit CG gradient
+against a dense solve, ensembles (vmap) and their sharding over two host devices, and the
+viscosity-identification example in its small mode.
+
+All in float64 on a small tank (a 0.2 x 0.4 water column at the left of a 0.6 m tank, dx = 0.04:
+50 fluid and 156 wall particles, gravity, laminar and artificial viscosity), 20 steps."""
+import dataclasses
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from vsph_jax import inverse, rollout, scenes
+from vsph_jax.driver import make_step
+from vsph_jax.neighbors import neighbor_search
+from vsph_jax.projection import ConjugateGradient, DenseSolve
+
+ROOT = Path(__file__).resolve().parents[1]
+N_STEPS = 20
+EVERY = 5
+FD_REL = 1e-5
+
+
+def tank_scene():
+    return dataclasses.replace(scenes.preset("dam_break"), lower=(0.0, 0.0), upper=(0.6, 0.5), dx=0.04,
+                               fluid_blocks=(((0.0, 0.0), (0.2, 0.4)),), headroom=0.3, viscosity=1e-3,
+                               no_slip=True, reference_speed=2.8)
+
+
+def observe(state, system):
+    """Fluid centroid, a soft front and the fluid kinetic energy: smooth observables."""
+    fluid = system.particles.fluid
+    m = jnp.where(fluid, system.particles.mass, 0.0)
+    centroid = jnp.sum(m[:, None] * state.position, axis=0) / jnp.sum(m)
+    front = inverse.soft_front(state.position, fluid, sharpness=25.0)
+    ke = 0.5 * jnp.sum(m * jnp.sum(state.velocity**2, axis=-1))
+    return jnp.concatenate([centroid, front[None], ke[None]])
+
+
+def loss_of(traj):
+    weights = jnp.asarray([1.0, 1.0, 1.0, 10.0], traj.observations.dtype)
+    return jnp.sum(weights[None, :] * traj.observations**2)
+
+
+# parameter name -> (lens, FD step relative to the value's scale)
+def parameters(method, state, system):
+    bottom = system.particles.wall & (state.position[:, -1] < 0.0)  # the tank floor slides
+    params = {
+        "viscosity": inverse.Viscosity(),
+        "artificial_viscosity": inverse.ArtificialViscosity(),
+        "gravity": inverse.Gravity(),
+        "rest_density": inverse.RestDensity(),
+        "h": inverse.SmoothingLength(),
+        "position": inverse.InitialPosition(),
+        "velocity": inverse.InitialVelocity(),
+        "wall_velocity": inverse.WallVelocity(mask=jnp.asarray(bottom)),
+    }
+    if method == "wcsph":
+        params["bulk_modulus"] = inverse.BulkModulus()
+    return params
+
+
+class Problem:
+    """One method's rollout, list, loss and compiled gradient (shared by the tests)."""
+
+    def __init__(self, method, gradient=rollout.Plain(), solver=None):
+        self.method = method
+        self.setup = scenes.build(tank_scene(), dtype=jnp.float64, method=method)
+        self.system = self.setup.system
+        # a start off rest: at rest every pair sits on the kink of the artificial viscosity's
+        # min(v_ab . x_ab, 0), where a derivative is only a convention (see rollout.py)
+        rng = np.random.default_rng(11)
+        fluid = np.asarray(self.system.particles.fluid)[:, None]
+        kick = np.where(fluid, 0.05 * rng.normal(size=self.setup.state.velocity.shape), 0.0)
+        self.state = dataclasses.replace(self.setup.state, velocity=self.setup.state.velocity + kick)
+        self.search = neighbor_search(self.system.space, self.setup.cutoff, self.setup.skin, format="dense")
+        options = None if method == "wcsph" else {"solver": solver or ConjugateGradient(tol=1e-10)}
+        init_fn, step_fn = make_step(method, self.search, options)
+        self.step_fn, self.init_fn = step_fn, init_fn
+        self.dt = jnp.asarray(self.setup.dt)
+        self.params = parameters(method, self.state, self.system)
+        self.values = {k: p.get(self.state, self.system) for k, p in self.params.items()}
+        self.rollout_fn = rollout.rollout(step_fn, N_STEPS, observe=observe, every=EVERY, gradient=gradient,
+                                          init_fn=init_fn)
+        self.nbrs = rollout.allocate_for(self.rollout_fn, self.state, self.system, self.dt, self.search,
+                                         check_solver=False)
+        self.loss = jax.jit(self.loss_fn)
+        self.grad = jax.jit(jax.grad(self.loss_fn))
+
+    def loss_fn(self, values):
+        state, system = inverse.apply(self.params, values, self.state, self.system)
+        return loss_of(self.rollout_fn(state, self.nbrs, system, self.dt))
+
+
+@pytest.fixture(scope="session")
+def problems():
+    return {}
+
+
+def get_problem(problems, method):
+    if method not in problems:
+        problems[method] = Problem(method)
+    return problems[method]
+
+
+def _directions(values, seed=0):
+    rng = np.random.default_rng(seed)
+    return {k: jnp.asarray(rng.normal(size=np.shape(v)), jnp.float64) for k, v in values.items()}
+
+
+def _fd(loss, values, key, direction, eps):
+    plus = dict(values, **{key: values[key] + eps * direction})
+    minus = dict(values, **{key: values[key] - eps * direction})
+    return (float(loss(plus)) - float(loss(minus))) / (2 * eps)
+
+
+# FD step per parameter: EPS[method][key] * SCALE[key] along a random unit-normal direction. The
+# steps were chosen by a convergence study (README.md): the explicit scheme's tension cut-off (P = 0
+# for J > 1) and the artificial viscosity's min(v.x, 0) are C1, so a large step that moves particles
+# across them has an O(eps) error, and the small steps are limited by round-off (and, for the
+# projection, by the CG tolerance 1e-10).
+SCALE = {"viscosity": 1e-3, "artificial_viscosity": 0.1, "gravity": 10.0, "rest_density": 1000.0, "h": 0.05,
+         "position": 0.04, "velocity": 1.0, "wall_velocity": 1.0, "bulk_modulus": 1e5}
+EPS = {"wcsph": {"viscosity": 1e-4, "artificial_viscosity": 1e-4, "gravity": 1e-4, "rest_density": 1e-6, "h": 1e-5,
+                 "position": 1e-6, "velocity": 1e-6, "wall_velocity": 1e-5, "bulk_modulus": 1e-4},
+       "isph": {"viscosity": 1e-3, "artificial_viscosity": 1e-3, "gravity": 1e-4, "h": 1e-5, "position": 1e-6,
+                "velocity": 1e-6, "wall_velocity": 1e-5}}
+
+
+@pytest.mark.parametrize("method", ["wcsph", "isph"])
+def test_gradient_equals_finite_differences(problems, method):
+    """d loss / d parameter along a random direction: autodiff vs central differences (float64),
+    relative error < 1e-5 for every parameter of issue 4 (eight for the projection, nine for the
+    explicit scheme, which has a bulk modulus).
+
+    The incompressible projection does not depend on rho0 (J = rho0/rho enters only through
+    derivatives of m/rho and the free-surface test): its gradient must vanish to round-off."""
+    prob = get_problem(problems, method)
+    grad = prob.grad(prob.values)
+    directions = _directions(prob.values)
+    errors = {}
+    for key, eps in EPS[method].items():
+        g = float(jnp.sum(grad[key] * directions[key]))
+        fd = _fd(prob.loss, prob.values, key, directions[key], eps * SCALE[key])
+        assert np.isfinite(g) and abs(fd) > 0, (key, g, fd)
+        errors[key] = abs(g - fd) / abs(fd)
+    print(method, {k: f"{e:.1e}" for k, e in errors.items()})
+    for key, err in errors.items():
+        assert err < FD_REL, (key, err, errors)
+    if method == "isph":
+        loss = float(prob.loss(prob.values))
+        assert abs(float(grad["rest_density"])) * SCALE["rest_density"] < 1e-10 * loss
+
+
+def test_checkpointed_equals_plain(problems):
+    prob = get_problem(problems, "wcsph")
+    for strategy in (rollout.Checkpointed(block=10), rollout.Checkpointed.sqrt()):
+        ck = rollout.rollout(prob.step_fn, N_STEPS, observe=observe, every=EVERY, gradient=strategy)
+
+        def loss(values):
+            state, system = inverse.apply(prob.params, values, prob.state, prob.system)
+            return loss_of(ck(state, prob.nbrs, system, prob.dt))
+
+        g_ck = jax.jit(jax.grad(loss))(prob.values)
+        g_plain = prob.grad(prob.values)
+        for key in prob.params:
+            np.testing.assert_allclose(g_ck[key], g_plain[key], rtol=1e-10, atol=1e-10 * float(jnp.max(jnp.abs(g_plain[key]))) + 1e-300)
+        if strategy.block == 10:
+            break  # the sqrt schedule for 20 steps / every 5 is block 5: checked on isph below
+
+
+def test_checkpointed_equals_plain_isph(problems):
+    prob = get_problem(problems, "isph")
+    ck = rollout.rollout(prob.step_fn, N_STEPS, observe=observe, every=EVERY, gradient=rollout.Checkpointed.sqrt(),
+                         init_fn=prob.init_fn)
+    keys = ("viscosity", "gravity", "position")
+
+    def loss(values, fn):
+        state, system = inverse.apply({k: prob.params[k] for k in keys}, values, prob.state, prob.system)
+        return loss_of(fn(state, prob.nbrs, system, prob.dt))
+
+    sub = {k: prob.values[k] for k in keys}
+    g_ck = jax.jit(jax.grad(lambda v: loss(v, ck)))(sub)
+    g_plain = prob.grad(prob.values)
+    # not 1e-10: CG stops at a data-dependent iteration, and the recomputed forward pass of a
+    # checkpointed block is compiled differently, so the solves differ at the CG tolerance (1e-10);
+    # measured: 2e-9 relative at most. (The explicit scheme agrees to 1e-10, test above.)
+    for key in keys:
+        scale = float(jnp.max(jnp.abs(g_plain[key])))
+        np.testing.assert_allclose(g_ck[key], g_plain[key], rtol=0, atol=1e-8 * scale)
+
+
+def test_jvp_equals_vjp(problems):
+    prob = get_problem(problems, "wcsph")
+    direction = _directions(prob.values, seed=3)
+    _, forward = jax.jit(lambda v, t: jax.jvp(prob.loss_fn, (v,), (t,)))(prob.values, direction)
+    grad = prob.grad(prob.values)
+    reverse = sum(jnp.sum(grad[k] * direction[k]) for k in prob.params)
+    np.testing.assert_allclose(float(forward), float(reverse), rtol=1e-10)
+
+
+def _one_step_grad(solver, tank):
+    setup, search, nbrs = tank
+    _, step_fn = make_step("isph", search, {"solver": solver})
+    rng = np.random.default_rng(5)
+    w = jnp.asarray(rng.normal(size=setup.state.velocity.shape))
+    fluid = np.asarray(setup.system.particles.fluid)[:, None]
+    start = dataclasses.replace(setup.state, velocity=setup.state.velocity + jnp.asarray(
+        np.where(fluid, 0.05 * rng.normal(size=fluid.shape[:1] + (2,)), 0.0)))
+
+    def loss(values):
+        state, system = inverse.apply({"viscosity": inverse.Viscosity(), "gravity": inverse.Gravity(),
+                                       "position": inverse.InitialPosition()}, values, start, setup.system)
+        new, _, stats = step_fn(state, nbrs, system, jnp.asarray(setup.dt))
+        return jnp.sum(w * new.velocity) + 1e-4 * jnp.sum(new.pressure_half), stats.solver_residual
+
+    values = {"viscosity": setup.system.model.dissipation[0].viscosity, "gravity": setup.system.model.gravity,
+              "position": setup.state.position}
+    return jax.jit(jax.grad(loss, has_aux=True))(values)
+
+
+@pytest.fixture(scope="module")
+def tank():
+    setup = scenes.build(tank_scene(), dtype=jnp.float64, method="isph")
+    search = neighbor_search(setup.system.space, setup.cutoff, setup.skin, format="dense")
+    return setup, search, search.allocate(setup.state.position)
+
+
+def _rel(a, b):
+    return max(float(jnp.max(jnp.abs(a[k] - b[k])) / jnp.max(jnp.abs(b[k]))) for k in b)
+
+
+def test_cg_gradient_equals_dense_gradient(tank):
+    """The implicit gradient through lax.custom_linear_solve (CG) equals the gradient through a
+    dense LU solve of the same projection step; when CG stops short (maxiter) the forward residual
+    says so and the gradient is off by about that residual, not silent garbage. The loss reads the
+    wall pressure too: a wall unknown with no fluid in reach is a zero row of A, and before
+    ConjugateGradient masked it, its adjoint solve broke down into NaN."""
+    g_dense, _ = _one_step_grad(DenseSolve(), tank)
+    g_cg, res = _one_step_grad(ConjugateGradient(tol=1e-10), tank)
+    assert float(res) < 1e-9
+    err = _rel(g_cg, g_dense)
+    assert err < 1e-7, err
+    g_short, res_short = _one_step_grad(ConjugateGradient(tol=1e-10, maxiter=5), tank)
+    err_short = _rel(g_short, g_dense)
+    print(f"CG tol 1e-10: grad rel err {err:.1e}; CG stopped at 5 iterations: residual {float(res_short):.1e}, "
+          f"grad rel err {err_short:.1e}")
+    assert float(res_short) > 1e-4  # it did stop short, and the step reports it
+    assert err_short > 10 * err and np.isfinite(err_short)
+
+
+def test_ensemble_vmap_equals_loop(problems):
+    prob = get_problem(problems, "wcsph")
+    nus = jnp.asarray([5e-4, 2e-3])
+
+    def loss(nu):
+        return prob.loss_fn(dict(prob.values, viscosity=nu))
+
+    batched = jax.jit(rollout.ensemble(jax.value_and_grad(loss)))(nus)
+    for k, nu in enumerate(nus):
+        value, grad = jax.jit(jax.value_and_grad(loss))(nu)
+        np.testing.assert_allclose(batched[0][k], value, rtol=1e-12)
+        np.testing.assert_allclose(batched[1][k], grad, rtol=1e-10)
+
+
+def test_rollout_argument_errors(problems):
+    prob = get_problem(problems, "wcsph")
+    with pytest.raises(ValueError, match="every=3 must divide n_steps=20"):
+        rollout.rollout(prob.step_fn, 20, every=3)
+    with pytest.raises(ValueError, match="n_steps"):
+        rollout.rollout(prob.step_fn, 0)
+    with pytest.raises(ValueError, match="block=7"):
+        rollout.rollout(prob.step_fn, 20, every=5, gradient=rollout.Checkpointed(block=7))
+    with pytest.raises(ValueError, match="block"):
+        rollout.Checkpointed(block=0)
+    with pytest.raises(ValueError, match="BulkModulus"):
+        inverse.BulkModulus().get(None, get_problem(problems, "isph").system)
+    with pytest.raises(ValueError, match="batch size 3"):
+        rollout.shard(jnp.zeros((3, 2)), devices=[jax.devices()[0]] * 2)
+
+
+def test_overflow_is_reallocated_and_reported(problems):
+    """A deliberately small list overflows inside the scan (a value); run() reallocates and the
+    result equals that of a large list; check() raises on an overflowed trajectory."""
+    prob = get_problem(problems, "wcsph")
+    fn = rollout.rollout(prob.step_fn, N_STEPS, observe=observe, every=EVERY)
+    tight = neighbor_search(prob.system.space, prob.setup.cutoff, prob.setup.skin, format="dense",
+                            capacity_multiplier=1.0)
+    small = tight.allocate(1.3 * prob.state.position)  # a stretched lattice: fewer neighbours
+    traj_small = jax.jit(fn)(prob.state, small, prob.system, prob.dt)
+    assert bool(traj_small.overflow)
+    with pytest.raises(rollout.RolloutError, match="overflowed at step"):
+        rollout.check(traj_small)
+    traj, nbrs = rollout.run(fn, prob.state, prob.system, prob.dt, prob.search, nbrs=small)
+    assert not bool(traj.overflow) and nbrs.idx.shape[1] > small.idx.shape[1]
+    ref = jax.jit(fn)(prob.state, prob.nbrs, prob.system, prob.dt)
+    np.testing.assert_allclose(traj.observations, ref.observations, rtol=1e-12)
+
+
+SHARD_SCRIPT = textwrap.dedent("""
+    import os, sys
+    sys.path.insert(0, os.environ["ROOT"]); sys.path.insert(0, os.path.join(os.environ["ROOT"], "tests"))
+    import jax, jax.numpy as jnp, numpy as np
+    jax.config.update("jax_enable_x64", True)
+    jax.config.update("jax_numpy_rank_promotion", "raise")
+    assert len(jax.devices()) == 2, jax.devices()
+    from test_rollout import Problem
+    from vsph_jax import rollout
+    import test_rollout
+    test_rollout.N_STEPS = 10
+    prob = Problem("wcsph")
+    loss = lambda nu: prob.loss_fn(dict(prob.values, viscosity=nu))
+    fn = jax.jit(rollout.ensemble(jax.value_and_grad(loss)))
+    nus = jnp.asarray([5e-4, 1e-3, 2e-3, 4e-3])
+    sharded = rollout.shard(nus)
+    assert len(sharded.sharding.device_set) == 2
+    value, grad = fn(sharded)
+    assert len(value.sharding.device_set) == 2, value.sharding
+    ref_value, ref_grad = fn(nus)
+    np.testing.assert_allclose(value, ref_value, rtol=1e-12)
+    np.testing.assert_allclose(grad, ref_grad, rtol=1e-10)
+    print("sharded over", sorted(d.id for d in value.sharding.device_set), "ok")
+""")
+
+
+def test_ensemble_sharded_over_two_host_devices():
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", ROOT=str(ROOT),
+               JAX_PLATFORMS="cpu")
+    out = subprocess.run([sys.executable, "-c", SHARD_SCRIPT], env=env, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "sharded over [0, 1] ok" in out.stdout
+
+
+def test_identify_viscosity_example_small(tmp_path):
+    sys.path.insert(0, str(ROOT / "examples"))
+    try:
+        import identify_viscosity
+    finally:
+        sys.path.pop(0)
+    code = identify_viscosity.main(["--small", "--out", str(tmp_path)])
+    assert code == 0
+    assert (tmp_path / "identify_viscosity.json").exists() and (tmp_path / "identify_viscosity.png").exists()
