@@ -257,12 +257,14 @@ def fit(rollout_fn: Callable, apply_fn: Callable, loss_fn: Callable, theta, stat
             :class:`Parameter` lenses; a transform such as :math:`\nu = e^{\theta}` goes here).
         loss_fn: ``loss_fn(trajectory, theta) -> scalar``.
         theta: starting optimisation variables (a pytree of arrays).
-        optimizer: an ``optax.GradientTransformation``.
+        optimizer: an ``optax.GradientTransformation`` (``optax.lbfgs()`` too: it gets the loss and
+            a loss function for its line search).
         iterations: number of updates.
         callback: ``callback(iteration, loss, theta)`` after each evaluation (e.g. print).
         extra_capacity: neighbour-list head room beyond what the start needs.
         check_solver: raise if a forward pressure solve missed its tolerance.
-        tol_loss: stop early when the loss falls below it.
+        tol_loss: stop early when the loss falls below it (the loop also stops when an update no
+            longer moves theta, 1e-12 relative).
 
     Returns:
         :class:`FitResult` with the final ``theta`` and a history of ``{"iteration", "loss",
@@ -278,6 +280,10 @@ def fit(rollout_fn: Callable, apply_fn: Callable, loss_fn: Callable, theta, stat
         return loss_fn(traj, th), traj
 
     value_and_grad = jax.jit(jax.value_and_grad(objective, has_aux=True))
+    value_only = jax.jit(lambda th, nbrs: objective(th, nbrs)[0])
+    import optax
+
+    extra_args = isinstance(optimizer, optax.GradientTransformationExtraArgs)
 
     def allocate(th, extra):
         s, _ = apply_fn(th, state, system)
@@ -306,6 +312,13 @@ def fit(rollout_fn: Callable, apply_fn: Callable, loss_fn: Callable, theta, stat
             callback(it, loss, theta)
         if it == iterations or (tol_loss is not None and loss < tol_loss):
             break
-        updates, opt_state = optimizer.update(grad, opt_state, theta)
+        if extra_args:  # e.g. optax.lbfgs, whose line search evaluates the loss
+            updates, opt_state = optimizer.update(grad, opt_state, theta, value=jnp.asarray(loss), grad=grad,
+                                                  value_fn=lambda th: value_only(th, nbrs))
+        else:
+            updates, opt_state = optimizer.update(grad, opt_state, theta)
         theta = jax.tree_util.tree_map(lambda a, u: a + u, theta, updates)
+        if all(bool(jnp.all(jnp.abs(u) <= 1e-12 * (1.0 + jnp.abs(a))))
+               for a, u in zip(jax.tree_util.tree_leaves(theta), jax.tree_util.tree_leaves(updates))):
+            break  # converged: the optimiser no longer moves
     return FitResult(theta=theta, history=history, nbrs=nbrs, wall_time_s=_time.perf_counter() - t0)
