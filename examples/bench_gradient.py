@@ -62,15 +62,17 @@ def main(argv=None):
             roll = rollout.rollout(step_fn, n, observe=lambda s, sy: jnp.sum(s.velocity**2), every=1,
                                    gradient=strategy)
 
-            def loss(nu, state):
+            def loss(nu, x0, v0):
+                state = dataclasses.replace(setup.state, position=x0, velocity=v0)
                 st, sy = lens.set(state, setup.system, nu)
                 return jnp.sum(roll(st, nbrs, sy, dt).observations)
 
             nu = lens.get(setup.state, setup.system)
-            fwd = jax.jit(loss).lower(nu, setup.state).compile()
-            grad = jax.jit(jax.grad(loss, argnums=(0, 1))).lower(nu, setup.state).compile()
-            row[f"forward_s"] = timed(fwd, nu, setup.state)
-            row[f"{name}_gradient_s"] = timed(grad, nu, setup.state)
+            inputs = (nu, setup.state.position, setup.state.velocity)
+            fwd = jax.jit(loss).lower(*inputs).compile()
+            grad = jax.jit(jax.grad(loss, argnums=(0, 1, 2))).lower(*inputs).compile()
+            row["forward_s"] = timed(fwd, *inputs)
+            row[f"{name}_gradient_s"] = timed(grad, *inputs)
             row[f"{name}_ratio"] = row[f"{name}_gradient_s"] / row["forward_s"]
             row["forward_temp_mb"] = fwd.memory_analysis().temp_size_in_bytes / 2**20
             row[f"{name}_temp_mb"] = grad.memory_analysis().temp_size_in_bytes / 2**20

@@ -347,3 +347,15 @@ def test_identify_viscosity_example_small(tmp_path):
     code = identify_viscosity.main(["--small", "--out", str(tmp_path)])
     assert code == 0
     assert (tmp_path / "identify_viscosity.json").exists() and (tmp_path / "identify_viscosity.png").exists()
+
+
+@pytest.mark.parametrize("name", ["rollout_gradient_map", "identify_viscosity", "control"])
+def test_notebook_runs_small(name):
+    nbformat = pytest.importorskip("nbformat")
+    nbclient = pytest.importorskip("nbclient")
+    nb = nbformat.read(ROOT / "notebooks" / f"{name}.ipynb", as_version=4)
+    os.environ["VSPH_NOTEBOOK_SMALL"] = "1"
+    os.environ["PYTHONPATH"] = os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])
+    client = nbclient.NotebookClient(nb, timeout=300, kernel_name="python3",
+                                     resources={"metadata": {"path": str(ROOT / "notebooks")}})
+    client.execute()
