@@ -55,7 +55,7 @@ def main(argv=None) -> int:
     search = neighbor_search(setup.system.space, setup.cutoff, setup.skin, format="dense")
     # a tight CG tolerance: the implicit gradient's error grows with it (README.md), and L-BFGS's line
     # search needs a loss and gradient that agree
-    options = {"solver": ConjugateGradient(tol=1e-9)} if args.method == "isph" else None
+    options = {"solver": ConjugateGradient(tol=1e-8)} if args.method == "isph" else None
     init_fn, step_fn = make_step(args.method, search, options)
     n_steps = max(1, int(math.ceil(args.time / setup.dt)))
     dt = jnp.asarray(args.time / n_steps)

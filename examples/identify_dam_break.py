@@ -47,7 +47,7 @@ def main(argv=None) -> int:
     p.add_argument("--noise", type=non_negative, default=0.002, help="noise on each front position (m)")
     p.add_argument("--guess", type=positive, default=6.0)
     p.add_argument("--method", choices=("wcsph", "isph"), default="isph")
-    p.add_argument("--iterations", type=int, default=15)
+    p.add_argument("--iterations", type=int, default=10)
     p.add_argument("--tolerance", type=positive, default=0.02)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--small", action="store_true")

@@ -84,7 +84,7 @@ plt.xlabel("iteration"); plt.ylabel("nu");"""),
                "time T (projection scheme). `examples/control_initial_velocity.py` is the command-line version."),
         ("code", SETUP),
         ("code", """import control_initial_velocity as ctl
-code = ctl.main(["--small", "--iterations", "8", "--out", "/tmp/vsph_control_nb"] if SMALL else ["--out", "/tmp/vsph_control_nb"])
+code = ctl.main(["--small", "--time", "0.1", "--target", "0.15", "--iterations", "6", "--out", "/tmp/vsph_control_nb"] if SMALL else ["--out", "/tmp/vsph_control_nb"])
 print("exit code", code)"""),
         ("code", """from IPython.display import Image
 Image("/tmp/vsph_control_nb/control_initial_velocity.png")"""),

@@ -264,7 +264,7 @@ def fit(rollout_fn: Callable, apply_fn: Callable, loss_fn: Callable, theta, stat
         extra_capacity: neighbour-list head room beyond what the start needs.
         check_solver: raise if a forward pressure solve missed its tolerance.
         tol_loss: stop early when the loss falls below it (the loop also stops when an update no
-            longer moves theta, 1e-12 relative).
+            longer moves theta, 1e-10 relative).
 
     Returns:
         :class:`FitResult` with the final ``theta`` and a history of ``{"iteration", "loss",
@@ -318,7 +318,7 @@ def fit(rollout_fn: Callable, apply_fn: Callable, loss_fn: Callable, theta, stat
         else:
             updates, opt_state = optimizer.update(grad, opt_state, theta)
         theta = jax.tree_util.tree_map(lambda a, u: a + u, theta, updates)
-        if all(bool(jnp.all(jnp.abs(u) <= 1e-12 * (1.0 + jnp.abs(a))))
+        if all(bool(jnp.all(jnp.abs(u) <= 1e-10 * (1.0 + jnp.abs(a))))
                for a, u in zip(jax.tree_util.tree_leaves(theta), jax.tree_util.tree_leaves(updates))):
             break  # converged: the optimiser no longer moves
     return FitResult(theta=theta, history=history, nbrs=nbrs, wall_time_s=_time.perf_counter() - t0)
