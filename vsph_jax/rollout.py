@@ -43,8 +43,11 @@ How gradients treat the discrete parts of a step:
       The derivative is that of the *exact* solve evaluated at the returned x. When CG stops short
       of its tolerance (or at ``maxiter``) the forward x and the adjoint :math:`\lambda` each
       carry an error of the order of the relative residual, and the gradient is that of the
-      exact-solve map, not of the truncated-CG function actually computed; the two differ by
-      O(residual) (measured numbers in README.md and ``tests/test_rollout.py``). The stats of every
+      exact-solve map, not of the truncated-CG function actually computed. Measured (README.md,
+      ``tests/test_rollout.py``): one projection step, CG at tol 1e-10 vs a dense solve, 1e-9; CG
+      stopped at 5 iterations (residual 3e-2), gradient 1.3e-1 off; 20 steps at the default tol
+      1e-6, d loss/d viscosity 1.8e-3 off while central differences of the same rollout are 7e-6
+      off: use tol 1e-8 to 1e-10 in float64 when gradients matter. The stats of every
       step carry the residual, so a caller can see whether the forward solves met the tolerance;
       the adjoint solves are not reported by jax.scipy.
 
