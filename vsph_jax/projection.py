@@ -154,7 +154,13 @@ class ConjugateGradient(LinearSolver):
             inv_d = jnp.where(diagonal > 0, 1.0 / jnp.where(diagonal > 0, diagonal, 1.0), 0.0)
             precond = lambda v: inv_d * v  # noqa: E731
         shifted = lambda v: operator(v) + self.regularization * diagonal * v  # noqa: E731
-        x, _ = jsl.cg(shifted, rhs, tol=self.tol, atol=self.tol * scale, maxiter=self.maxiter, M=precond)
+        # rows with a zero diagonal (e.g. a wall unknown with no fluid in reach) are zero rows: their
+        # value is 0 and, masked outside the solve, so is their adjoint (an adjoint right-hand side
+        # there would never converge and the preconditioned CG would break down into NaN)
+        active = diagonal > 0
+        x, _ = jsl.cg(shifted, jnp.where(active, rhs, 0.0), tol=self.tol, atol=self.tol * scale,
+                      maxiter=self.maxiter, M=precond)
+        x = jnp.where(active, x, 0.0)
         return x, _info(operator, x, rhs, self.tol, scale)
 
 
@@ -281,7 +287,7 @@ def compliance(system: System, dt):
 
 
 def pressure_system(position, system: System, pairs, dt, free_surface_threshold, stabilization=0.0) -> PressureSystem:
-    rho_fn = lambda x: constraint_density(x, system, pairs)  # noqa: E731
+    rho_fn = lambda x: constraint_density(x, system, pairs, position)  # noqa: E731
     rho, jvp_fn = jax.linearize(rho_fn, position)
     vjp_fn = jax.linear_transpose(jvp_fn, position)
     particles = system.particles
@@ -396,7 +402,7 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
 
     def explicit_force(x, v, p, system, pairs, rho):
         def potential(y):
-            return external_energy(y, system) + pressure_energy(y, p, system, pairs)
+            return external_energy(y, system) + pressure_energy(y, p, system, pairs, x)
 
         force = -jax.grad(potential)(x)
         if system.model.dissipation:
@@ -475,7 +481,7 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
             for _ in range(newton_iterations):
                 v_new = jnp.where(fluid, v_tilde + 0.5 * dt * ps.pressure_acceleration(ps.expand(dp)), v)
                 x_new = system.space.shift(x, dt * jnp.where(fluid, v_new, 0.0))  # walls stay put (a lid is a belt)
-                j_new = rho0 / constraint_density(x_new, system, pairs)
+                j_new = rho0 / constraint_density(x_new, system, pairs, x_new)
                 resid = ps.restrict(to_rate * (j_new + j_n - 2.0)) + ps.compliance * (ps.expand(p_old) + dp)
                 delta, info = solve(-resid)
                 dp = dp + delta
