@@ -96,8 +96,8 @@ def test_viscous_forces_equal_morris_and_monaghan(case):
 
 @pytest.mark.parametrize("name", ["poiseuille", "cavity_re100"])
 def test_no_slip_wall_extrapolation(name):
-    """Morris's extrapolated wall velocity: fluid-wall pairs weighted by beta = min(1.5, 1 + d_B/d_A),
-    d the distances to the wall face beyond which the wall particle lies (numpy, all pairs)."""
+    """Morris's extrapolated wall velocity: fluid-wall pairs weighted by beta = min(beta_max, 1 + d_B/d_A),
+    d the distances to the wall surface at the box point nearest the wall particle (numpy, all pairs)."""
     scene = scenes.preset(name)
     scene = dataclasses.replace(scene, dx=(scene.upper[1] - scene.lower[1]) / 8)
     setup = scenes.build(scene, dtype=jnp.float64)
@@ -112,21 +112,20 @@ def test_no_slip_wall_extrapolation(name):
     force = -jax.grad(rayleigh_dissipation, argnums=1)(x, v, system, pairs, rho)
     pos, mass = np.asarray(x), np.asarray(system.particles.mass)
     fluid = np.asarray(system.particles.kind) == FLUID
-    lo, hi = np.asarray(scene.lower), np.asarray(scene.upper)
-    bounded = ~np.asarray(scene.periodic)
-    out = np.concatenate([np.where(bounded, lo - pos, -np.inf), np.where(bounded, pos - hi, -np.inf)], axis=1)
-    face = np.argmax(out, axis=1)  # per (wall) particle
-    d_b = np.maximum(out[np.arange(len(pos)), face], 0.0)
-    inside = np.concatenate([pos - lo, hi - pos], axis=1)  # (N, 2d)
-    d_a = inside[:, face]  # [a, b]: distance of a to b's face
-    beta = np.minimum(1.5, 1.0 + d_b[None, :] / np.where(d_a > 0, d_a, 1.0))
-    beta = np.where(d_a > 0, beta, 1.5)
+    lo, hi = (np.asarray(b, np.float64) for b in morris.wall_box)
+    near = np.clip(pos, lo, hi)  # per (wall) particle b: nearest point of the fluid box
+    out = pos - near
+    d_b = np.linalg.norm(out, axis=1)
+    normal = out / np.where(d_b > 0, d_b, 1.0)[:, None]
+    d_a = np.einsum("bk,abk->ab", normal, near[None, :, :] - pos[:, None, :])  # [a, b]
+    beta = np.minimum(morris.beta_max, 1.0 + d_b[None, :] / np.where(d_a > 0, d_a, 1.0))
+    beta = np.where(d_a > 0, beta, morris.beta_max)
     mixed = fluid[:, None] & ~fluid[None, :]
     weight = np.where(mixed, beta, 1.0)
     any_fluid = fluid[:, None] | fluid[None, :]
     expected = reference.morris_force(pos, np.asarray(v), mass, np.asarray(rho), float(system.model.h),
                                       float(morris.viscosity), _lengths(scene), any_fluid, weight)
-    assert np.any(mixed & (weight > 1.0) & (weight < 1.5))  # the test exercises the extrapolation
+    assert np.any(mixed & (weight > 1.0) & (weight < morris.beta_max))  # the test exercises the extrapolation
     scale = np.abs(expected[fluid]).max()
     np.testing.assert_allclose(np.asarray(force)[fluid], expected[fluid], rtol=0, atol=1e-10 * scale)
 

@@ -195,36 +195,38 @@ class MorrisViscosity(Dissipation):
     Morris et al. cap beta at 1.5; with that cap a Poiseuille channel 10 particles across ran 9.4 %
     fast at steady state here (2.6 % with 2, 2.0 % with 3: ``validate_poiseuille.py``), so the
     default cap is 3.
-    ``wall_box = (lower, upper)`` is the fluid region whose faces (along ``bounded`` axes) are
-    the wall surfaces; ``None`` keeps the wall particles' own velocity.
+    ``wall_box = (lower, upper)`` is the fluid region whose faces are the wall surfaces (-inf/+inf
+    where there is no wall: periodic axes, an open top); ``None`` keeps the wall particles' own velocity.
     """
 
     viscosity: jax.Array = 0.0
     no_slip: bool = eqx.field(static=True, default=True)
     wall_box: tuple | None = None
-    bounded: tuple | None = eqx.field(static=True, default=None)
     beta_max: float = eqx.field(static=True, default=3.0)
 
     def wall_factor(self, geom, fi, fj):
-        r""":math:`\beta_{AB}` per pair (1 for fluid-fluid and wall-wall pairs)."""
+        r""":math:`\beta_{AB}` per pair (1 for fluid-fluid and wall-wall pairs).
+
+        The wall surface seen by wall particle B is the nearest point p of the fluid box,
+        :math:`p = \mathrm{clip}(x_B, \mathrm{lower}, \mathrm{upper})`, with outward normal
+        :math:`n = (x_B - p)/|x_B - p|`: :math:`d_B = |x_B - p|`, :math:`d_A = (p - x_A)\cdot n`.
+        At a corner n is diagonal; the choice is continuous there (a nearest face would jump).
+        """
         pairs = geom.pairs
         lower, upper = self.wall_box
         x_i, x_j = pairs.of_i(geom.position), pairs.of_j(geom.position)
         x_f = jnp.where(fi[..., None], x_i, x_j)  # the fluid particle of a mixed pair
         x_w = jnp.where(fi[..., None], x_j, x_i)
-        lo = jnp.asarray(lower, x_f.dtype)
-        hi = jnp.asarray(upper, x_f.dtype)
-        lo = lo.reshape((1,) * (x_f.ndim - 1) + lo.shape)
-        hi = hi.reshape((1,) * (x_f.ndim - 1) + hi.shape)
-        bounded = jnp.asarray(self.bounded, bool).reshape((1,) * (x_f.ndim - 1) + (len(self.bounded),))
-        # the wall face the wall particle lies beyond: the largest outward distance over bounded faces
-        # faces ordered (lower faces by axis, then upper faces); a tie (a corner) takes the first
-        out = jnp.concatenate([jnp.where(bounded, lo - x_w, -jnp.inf), jnp.where(bounded, x_w - hi, -jnp.inf)], -1)
-        inside = jnp.concatenate([x_f - lo, hi - x_f], -1)
-        face = jnp.argmax(out, axis=-1)
-        d_w = jnp.take_along_axis(out, face[..., None], axis=-1)[..., 0]
-        d_f = jnp.take_along_axis(inside, face[..., None], axis=-1)[..., 0]
-        ratio = jnp.maximum(d_w, 0.0) / jnp.where(d_f > 0, d_f, 1.0)
+        shape = (1,) * (x_f.ndim - 1) + (x_f.shape[-1],)
+        lo = jnp.asarray(lower, x_f.dtype).reshape(shape)
+        hi = jnp.asarray(upper, x_f.dtype).reshape(shape)
+        p = jnp.clip(x_w, lo, hi)
+        out = x_w - p
+        d_w2 = jnp.sum(out * out, axis=-1)
+        d_w = jnp.sqrt(jnp.where(d_w2 > 0, d_w2, 1.0))
+        n = out / d_w[..., None]
+        d_f = jnp.sum((p - x_f) * n, axis=-1)
+        ratio = jnp.where(d_w2 > 0, d_w, 0.0) / jnp.where(d_f > 0, d_f, 1.0)
         beta = jnp.where(d_f > 0, jnp.minimum(self.beta_max, 1.0 + ratio), self.beta_max)
         return jnp.where(fi != fj, beta, 1.0)
 

@@ -503,6 +503,15 @@ def _closest_wall(fluid, wall, lower, upper, periodic, radius):
     return None if best[0] is None else best
 
 
+def _wall_box(scene: Scene, dtype):
+    """The fluid box whose faces are wall surfaces; +-inf where there is none (periodic, open top)."""
+    lower = [-math.inf if p else lo for lo, p in zip(scene.lower, scene.periodic)]
+    upper = [math.inf if p else hi for hi, p in zip(scene.upper, scene.periodic)]
+    if scene.walls == "open_top":
+        upper[-1] = math.inf
+    return jnp.asarray(lower, dtype), jnp.asarray(upper, dtype)
+
+
 def build(scene: Scene, dtype=jnp.float32, method: str = "wcsph") -> Setup:
     """Build a preset or user scene: fluid from ``fluid_blocks``, walls from ``walls``.
 
@@ -612,8 +621,7 @@ def build_from_particles(scene: Scene, fluid_position, fluid_velocity, wall_posi
         walls_present = scene.walls != "none"
         dissipation.append(MorrisViscosity(
             viscosity=jnp.asarray(scene.viscosity, dtype), no_slip=scene.no_slip,
-            wall_box=(jnp.asarray(scene.lower, dtype), jnp.asarray(scene.upper, dtype)) if walls_present else None,
-            bounded=tuple(not p for p in scene.periodic) if walls_present else None))
+            wall_box=_wall_box(scene, dtype) if walls_present else None))
     if scene.artificial_viscosity > 0:
         dissipation.append(ArtificialViscosity(alpha=jnp.asarray(scene.artificial_viscosity, dtype),
                                                sound_speed=jnp.asarray(c, dtype)))
