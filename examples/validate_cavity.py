@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
-REFDATA = HERE.parent.parent / "shared" / "refdata"
+REFDATA = HERE / "refdata"  # copied from ../shared/refdata (sources in each header)
 
 
 def ghia(re):

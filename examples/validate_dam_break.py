@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
-REFDATA = HERE.parent.parent / "shared" / "refdata"
+REFDATA = HERE / "refdata"  # copied from ../shared/refdata (sources in each header)
 SPLISHSPLASH_DFSPH_FRONT = {  # PEERS.md: DFSPH, 4,851 particles, front x (m) at t = 0.1 ... 0.6 s
     "time": [0.1, 0.2, 0.3, 0.4, 0.5, 0.6],
     "front": [1.120, 1.427, 1.839, 2.324, 2.887, 3.504],

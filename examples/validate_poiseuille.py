@@ -7,7 +7,7 @@ periodic in x, no-slip walls) with the chosen method and compares u(y, t) with
     \\sin\\frac{(2n+1)\\pi y}{L} e^{-(2n+1)^2 \\pi^2 \\nu t / L^2}
 
 at tau = nu t / L^2 in {0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1}; the series is cross-checked against
-``../shared/refdata/poiseuille_morris1997_series_nondim.csv``. Error: max over fluid particles of
+``examples/refdata/poiseuille_morris1997_series_nondim.csv`` (a copy of ../shared/refdata). Error: max over fluid particles of
 |u - u_exact| divided by the steady centreline speed F L^2 / (8 nu).
 
 One command per run: ``vsph run poiseuille --method wcsph``. Writes
@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
-REFDATA = HERE.parent.parent / "shared" / "refdata" / "poiseuille_morris1997_series_nondim.csv"
+REFDATA = HERE / "refdata" / "poiseuille_morris1997_series_nondim.csv"  # copied from ../shared/refdata
 TAUS = (0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0)
 
 

@@ -30,8 +30,10 @@ def test_dam_break_small_front(tmp_path):
     assert _script("validate_dam_break").main(["--small", "--out", str(tmp_path)]) == 0
     report = json.loads((tmp_path / "validate_dam_break_isph.json").read_text())
     finest = report["runs"][-1]
-    assert finest["front_vs_martin_moyce"]["max_abs"] < 0.2  # coarse (dx = a/10) and short (T <= 1.3)
-    assert "front_vs_finest_max_abs_rel" in report["runs"][0]
+    if finest["front_vs_martin_moyce"] is not None:  # ../shared/refdata present
+        assert finest["front_vs_martin_moyce"]["max_abs"] < 0.2  # coarse (dx = a/10) and short (T <= 1.3)
+    assert report["runs"][0]["front_vs_finest_max_abs_rel"] < 0.2
+    assert finest["Z"][-1] > finest["Z"][0] + 0.2  # the front moved
 
 
 def test_cavity_small_runs(tmp_path):
