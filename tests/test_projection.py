@@ -116,6 +116,26 @@ def test_pressure_force_from_autodiff_equals_eq31(tank):
                                atol=1e-10 * np.abs(expected[fluid]).max())
 
 
+def test_step_force_equals_grad_of_lagrangian_terms(tank):
+    """The predictor's force (pressure through the step's linearised density) equals jax.grad of
+    the external and pressure potentials and of the Rayleigh function, each differentiated whole."""
+    from vsph_jax.lagrangian import external_energy, rayleigh_dissipation
+    from vsph_jax.projection import explicit_force
+
+    setup, state, search = tank
+    pairs = pairs_of(search.allocate(state.position))
+    system = setup.system
+    rng = np.random.default_rng(4)
+    P = jnp.asarray(rng.uniform(-2000, 8000, size=state.pressure.shape))
+    v = jnp.asarray(rng.normal(size=state.velocity.shape))
+    x = state.position
+    ps = pressure_system(x, system, pairs, 1e-3, 0.95)
+    got = np.asarray(explicit_force(x, v, P, system, pairs, ps))
+    want = -jax.grad(lambda y: external_energy(y, system) + pressure_energy(y, P, system, pairs, x))(x)
+    want = np.asarray(want - jax.grad(rayleigh_dissipation, argnums=1)(x, v, system, pairs, ps.rho))
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-11 * np.abs(want).max())
+
+
 def test_step_solves_euler_lagrange_of_eq23():
     """A projection step (k = inf, dense solve, no free surface switching: a periodic box) makes
     the residual of eq. (9) for the Lagrangian (23) vanish, both terms by jax.grad."""

@@ -86,6 +86,7 @@ __all__ = [
     "density",
     "constraint_density",
     "pressure_energy",
+    "pressure_energy_of_density",
     "discrete_lagrangian_fractional",
 ]
 
@@ -350,8 +351,19 @@ def pressure_energy(position, pressure_half, system: System, pairs: Pairs, froze
     (eq. 31); ``pressure_half`` is :math:`\bar P`. ``frozen_position``: see
     :func:`constraint_density`.
     """
+    return pressure_energy_of_density(constraint_density(position, system, pairs, frozen_position), pressure_half,
+                                      system)
+
+
+def pressure_energy_of_density(rho, pressure_half, system: System) -> jax.Array:
+    r""":math:`\Pi_P` of :func:`pressure_energy` as a function of the densities.
+
+    The projection differentiates it with ``jax.grad`` in rho and applies the transpose of the
+    step's linearised density (:math:`\nabla_x\Pi_P = G^T\,\partial\Pi_P/\partial\rho`, the chain
+    rule that ``jax.grad`` of :func:`pressure_energy` applies), so the force reuses the kernel
+    gradients the pressure solve already holds.
+    """
     rho0 = system.model.rest_density
-    rho = constraint_density(position, system, pairs, frozen_position)
     J = rho0 / rho
     return -jnp.sum(pressure_half * system.particles.mass / rho0 * (J - 1.0))
 

@@ -91,12 +91,13 @@ import jax.numpy as jnp
 import jax.scipy.sparse.linalg as jsl
 
 from .diagnostics import step_stats
-from .lagrangian import System, constraint_density, external_energy, kinetic_energy, pressure_energy, rayleigh_dissipation
+from .lagrangian import (System, constraint_density, external_energy, kinetic_energy, pressure_energy_of_density,
+                         rayleigh_dissipation)
 from .neighbors import NeighborList, NeighborSearch, did_overflow, pairs_of
 from .particles import State
 
 __all__ = ["LinearSolver", "ConjugateGradient", "DenseSolve", "SolveInfo", "fractional_step", "PressureSystem",
-           "pressure_system", "check_model", "compliance"]
+           "pressure_system", "check_model", "compliance", "explicit_force"]
 
 
 class SolveInfo(eqx.Module):
@@ -241,14 +242,15 @@ class PressureSystem(eqx.Module):
         return jnp.where(self.constrained, self.restrict(self._particle_operator(self.expand(y))), 0.0)
 
 
-def _diagonal(position, system: System, pairs, weight, inv_mass, dt):
+def _diagonal(position, system: System, pairs, weight, inv_mass, dt, geom=None):
     r"""diag(A) matrix-free: :math:`\tfrac{\Delta t}{2} w_a^2 \sum_k m_k^{-1} |\partial\rho_a/\partial x_k|^2`
     with :math:`\partial\rho_a/\partial x_a = \sum_b m_b\nabla W_{ab}`,
     :math:`\partial\rho_a/\partial x_b = -m_b\nabla W_{ab}` (the kernel gradient is autodiff of W)."""
     from .density import pair_geometry
 
     model = system.model
-    geom = pair_geometry(position, pairs, system.space, model.kernel, model.h)
+    if geom is None:
+        geom = pair_geometry(position, pairs, system.space, model.kernel, model.h)
     fluid = system.particles.fluid
     keep = geom.mask & (pairs.of_i(fluid) | pairs.of_j(fluid))
     grad = jnp.where(keep[..., None], model.kernel.gradient(geom.dx, model.h), 0.0)
@@ -287,6 +289,8 @@ def compliance(system: System, dt):
 
 
 def pressure_system(position, system: System, pairs, dt, free_surface_threshold, stabilization=0.0) -> PressureSystem:
+    from .density import pair_geometry
+
     rho_fn = lambda x: constraint_density(x, system, pairs, position)  # noqa: E731
     rho, jvp_fn = jax.linearize(rho_fn, position)
     vjp_fn = jax.linear_transpose(jvp_fn, position)
@@ -297,21 +301,23 @@ def pressure_system(position, system: System, pairs, dt, free_surface_threshold,
     inv_mass = jnp.where(particles.fluid, 1.0 / particles.mass, 0.0)
     weight = particles.mass / rho**2
     constrained = unknown & (rho >= free_surface_threshold * system.model.rest_density)
-    diag_a = _diagonal(position, system, pairs, weight, inv_mass, dt)
-    stab_w = _stabilization_weights(position, system, pairs, diag_a, stabilization)
+    geom = pair_geometry(position, pairs, system.space, system.model.kernel, system.model.h)
+    diag_a = _diagonal(position, system, pairs, weight, inv_mass, dt, geom)
+    stab_w = _stabilization_weights(position, system, pairs, diag_a, stabilization, geom)
     return PressureSystem(rho=rho, weight=weight, inv_mass=inv_mass, representative=rep, unknown=unknown,
                           constrained=constrained, dt=jnp.asarray(dt, position.dtype),
                           compliance=ps_compliance(system, dt, rep), particle_diagonal=diag_a, stab_w=stab_w,
                           stab_pairs=pairs, jvp_fn=jvp_fn, vjp_fn=vjp_fn)
 
 
-def _stabilization_weights(position, system, pairs, diag_a, gamma):
+def _stabilization_weights(position, system, pairs, diag_a, gamma, geom=None):
     r"""Pair weights :math:`\beta\,(-W'(r)/r)` of the pressure stabilisation, scaled so that its
     diagonal is ``gamma`` times the mean diagonal of A over fluid particles (0 disables it)."""
     from .density import pair_geometry
 
     model = system.model
-    geom = pair_geometry(position, pairs, system.space, model.kernel, model.h)
+    if geom is None:
+        geom = pair_geometry(position, pairs, system.space, model.kernel, model.h)
     safe_r = jnp.where(geom.r > 0, geom.r, 1.0)
     kappa = jnp.where(geom.mask & (geom.r > 0), -model.kernel.dw_dr(geom.r, model.h) / safe_r, 0.0)
     if not gamma:
@@ -327,6 +333,20 @@ def ps_compliance(system, dt, rep):
     """Compliance per unknown: summed over a wall column, like every constraint row."""
     c = compliance(system, dt)
     return jax.ops.segment_sum(c, rep, num_segments=c.shape[0])
+
+
+def explicit_force(x, v, p, system, pairs, ps):
+    """-grad of the external and pressure potentials and of the Rayleigh function at x_n.
+
+    The pressure potential's gradient is ``jax.grad`` of :func:`pressure_energy` by the chain
+    rule through the density: ``jax.grad`` in rho, then G^T from the step's linearisation
+    (the same derivative, without evaluating the kernel gradients again;
+    ``tests/test_projection.py`` compares it with ``jax.grad`` of :func:`pressure_energy`)."""
+    (pressure_force,) = ps.vjp_fn(jax.grad(pressure_energy_of_density)(ps.rho, p, system))
+    force = -jax.grad(external_energy)(x, system) - pressure_force
+    if system.model.dissipation:
+        force = force - jax.grad(rayleigh_dissipation, argnums=1)(x, v, system, pairs, ps.rho)
+    return force
 
 
 def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None, constraint: str = "velocity",
@@ -400,15 +420,6 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
             return ConjugateGradient(tol=1e-6, regularization=1e-10)
         return ConjugateGradient(tol=1e-3, regularization=1e-6)
 
-    def explicit_force(x, v, p, system, pairs, rho):
-        def potential(y):
-            return external_energy(y, system) + pressure_energy(y, p, system, pairs, x)
-
-        force = -jax.grad(potential)(x)
-        if system.model.dissipation:
-            force = force - jax.grad(rayleigh_dissipation, argnums=1)(x, v, system, pairs, rho)
-        return force
-
     def solve_with(ps, slv, diagonal, rhs, scale):
         y, info = slv.solve(ps.apply, jnp.where(ps.constrained, rhs, 0.0), diagonal, rhs.shape[0], scale)
         return jnp.where(ps.constrained, y, 0.0), info
@@ -425,7 +436,7 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
         x, v = state.position, state.velocity
         ps = pressure_system(x, system, pairs, dt, free_surface_threshold, stabilization)
         zero = jnp.zeros_like(state.pressure)
-        force = explicit_force(x, v, zero, system, pairs, ps.rho)
+        force = explicit_force(x, v, zero, system, pairs, ps)
         fluid = system.particles.fluid[:, None]
         v_tilde = jnp.where(fluid, v + dt * force / system.particles.mass[:, None], v)
         diagonal = ps.jacobi_diagonal()
@@ -445,7 +456,7 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
         ps = pressure_system(x, system, pairs, dt, free_surface_threshold, stabilization)
         slv = get_solver(x.dtype)
         # eq. (32): forces of the Lagrangian (23) at x_n with P^{n-1/2} frozen, and viscosity
-        force = explicit_force(x, v, p_old, system, pairs, ps.rho)
+        force = explicit_force(x, v, p_old, system, pairs, ps)
         v_tilde = jnp.where(fluid, v + dt * force / particles.mass[:, None], v)
 
         diagonal = ps.jacobi_diagonal()
