@@ -129,3 +129,18 @@ def test_adaptive_halves_dt_and_keeps_the_chunk_plan(dam, monkeypatch):
     assert quarter.summary["dt"] == plan_dt / 4 and quarter.summary["steps"] == result.summary["steps"]
     np.testing.assert_allclose(np.asarray(result.state.position), np.asarray(quarter.state.position), rtol=0, atol=1e-12)
     assert math.isclose(float(result.state.time), SMALL["t_end"], abs_tol=1e-12)
+
+
+def test_energy_growth_is_a_fault_when_asked():
+    """A driven cavity gains energy from the lid: with energy_tolerance the run stops with the reason,
+    the step and the energy; without it (the default) the same run completes."""
+    scene = dataclasses.replace(scenes.preset("cavity_re100"), dx=0.1, t_end=0.02, frame_interval=0.02)
+    setup = scenes.build(scene, dtype=jnp.float64)
+    result = driver.simulate(setup, method="wcsph")
+    energy = [h["energy_last"] for h in result.history]
+    assert energy[-1] > 0.01  # the lid has put kinetic energy in (the fluid starts at rest)
+    with pytest.raises(driver.SimulationError, match="energy grew beyond its tolerance") as err:
+        driver.simulate(setup, method="wcsph", energy_tolerance=1.0)
+    assert 0 < err.value.step <= result.summary["steps"] and err.value.value > 0
+    with pytest.raises(ValueError, match="energy_tolerance=-1"):
+        driver.simulate(setup, method="wcsph", energy_tolerance=-1)

@@ -49,6 +49,9 @@ def _parser() -> argparse.ArgumentParser:
                      help="continue the run whose checkpoint.npz is in DIR (same outputs as an uninterrupted run)")
     run.add_argument("--density-tolerance", type=float, default=None, metavar="X",
                      help="fail when the fluid's max rho/rho0 - 1 exceeds X (default 0.15 wcsph, 0.05 isph)")
+    run.add_argument("--energy-tolerance", type=float, default=None, metavar="X",
+                     help="fail when the total energy exceeds the first step's E0 by X |E0| (off by default; for "
+                          "closed scenes: the dam break, Taylor-Green)")
     run.add_argument("--adaptive", action="store_const", const=True, default=None,
                      help="on a fault, redo the chunk with dt halved (up to 4 times); meant for --method isph")
     return p
@@ -103,6 +106,9 @@ def _check_options(args) -> None:
     tol = args.density_tolerance
     if tol is not None and (math.isnan(tol) or not tol > 0):
         raise ValueError(f"--density-tolerance={tol} is invalid; expected a number > 0 (inf: off)")
+    tol = args.energy_tolerance
+    if tol is not None and (math.isnan(tol) or not tol > 0):
+        raise ValueError(f"--energy-tolerance={tol} is invalid; expected a number > 0")
     if args.scene is None and args.resume is None:
         raise ValueError("run: a SCENE (preset name or .toml file) is required unless --resume DIR is given")
 
@@ -139,9 +145,10 @@ def _run(args) -> int:
     scene, overrides = _requested_scene(args)
     ckpt = None
     options = {"method": args.method, "dtype": args.dtype, "neighbor_format": args.neighbor_format,
-               "density_tolerance": args.density_tolerance, "adaptive": args.adaptive}
+               "density_tolerance": args.density_tolerance, "adaptive": args.adaptive,
+               "energy_tolerance": args.energy_tolerance}
     defaults = {"method": "wcsph", "dtype": "float32", "neighbor_format": "sparse", "density_tolerance": None,
-                "adaptive": False}
+                "adaptive": False, "energy_tolerance": None}
     checkpoint_every = args.checkpoint_every
     if args.resume is not None:
         ckpt = load_checkpoint(args.resume)
@@ -153,10 +160,11 @@ def _run(args) -> int:
             if scene_to_dict(scene) != scene_to_dict(saved):
                 ckpt.check_matches(dict(ckpt.config, scene=scene_to_dict(scene)), source=where)
             for key in options:
+                saved_value = ckpt.config.get(key)
                 if options[key] is None:
-                    options[key] = ckpt.config[key]
-                elif options[key] != ckpt.config[key]:
-                    raise CheckpointError(f"{where} is for another run: {key}={ckpt.config[key]!r} there, "
+                    options[key] = saved_value
+                elif options[key] != saved_value:
+                    raise CheckpointError(f"{where} is for another run: {key}={saved_value!r} there, "
                                           f"{key}={options[key]!r} here")
         except CheckpointError as err:
             raise ValueError(f"{err}; refusing to resume") from None
@@ -201,6 +209,7 @@ def _run(args) -> int:
         result = simulate(setup, method=method, neighbor_format=options["neighbor_format"], on_frame=on_frame,
                           progress=not args.no_progress, density_tolerance=options["density_tolerance"],
                           adaptive=options["adaptive"], checkpoint_every=checkpoint_every,
+                          energy_tolerance=options["energy_tolerance"],
                           on_checkpoint=on_checkpoint, resume=ckpt)
     except CheckpointError as err:
         raise ValueError(f"{err}; refusing to resume") from None

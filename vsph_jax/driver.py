@@ -207,6 +207,7 @@ def simulate(
     on_checkpoint=None,
     resume: Checkpoint | None = None,
     on_chunk=None,
+    energy_tolerance: float | None = None,
 ) -> RunResult:
     """Run a built scene to ``t_end``.
 
@@ -236,6 +237,11 @@ def simulate(
             its configuration must match (else :class:`~vsph_jax.checkpoint.CheckpointError`).
             A run started with its own ``system`` must be resumed with it again (the
             checkpoint records that one was given, not its values).
+        energy_tolerance: fail when a step's total energy (``stats.energy``: kinetic plus
+            potential, plus the elastic energy in the explicit scheme) exceeds the first step's
+            E0 by more than this fraction of |E0|. Off (None) by default: a driven scene (a lid,
+            a body force) gains energy legitimately; for a closed, dissipative one (the dam break,
+            the Taylor-Green vortex) growth means the integration is unstable.
 
     Raises:
         ValueError: bad arguments (before any work).
@@ -254,6 +260,9 @@ def simulate(
     if checkpoint_every is not None and (isinstance(checkpoint_every, bool) or not isinstance(checkpoint_every, int)
                                          or checkpoint_every < 1):
         raise ValueError(f"checkpoint_every={checkpoint_every!r} is invalid; expected an integer >= 1 (chunks)")
+    if energy_tolerance is not None and (isinstance(energy_tolerance, bool) or not isinstance(
+            energy_tolerance, (int, float)) or not energy_tolerance > 0):
+        raise ValueError(f"energy_tolerance={energy_tolerance!r} is invalid; expected a number > 0 (None: off)")
     tolerance = DENSITY_TOLERANCE[method] if density_tolerance is None else density_tolerance
     if isinstance(tolerance, bool) or not isinstance(tolerance, (int, float)) or not tolerance > 0:
         raise ValueError(f"density_tolerance={density_tolerance!r} is invalid; expected a number > 0 (inf: off)")
@@ -266,6 +275,8 @@ def simulate(
         neighbor_format = format_of(nbrs)
     config = run_config(setup, method, t_end, frame_interval, neighbor_format, max_chunk, float(tolerance), adaptive,
                         max_halvings, custom_system, projection_options)
+    if energy_tolerance is not None:
+        config["energy_tolerance"] = float(energy_tolerance)
     if resume is not None:
         resume.check_matches(config)
     search = neighbor_search(system.space, setup.cutoff, setup.skin, format=neighbor_format)
@@ -325,7 +336,7 @@ def simulate(
             "steps_per_s": counters["steps"] / max(timing["run"], 1e-12),
             "neighbor": {"format": neighbor_format, "capacity": int(np.shape(final_nbrs.idx)[-1]),
                          "reallocations": counters["reallocations"], "skin": setup.skin, "cutoff": setup.cutoff},
-            "faults": {"density_tolerance": float(tolerance), "adaptive": adaptive,
+            "faults": {"density_tolerance": float(tolerance), "energy_tolerance": energy_tolerance, "adaptive": adaptive,
                        "adaptive_retries": counters["retries"]},
             "checkpoints": {"every_chunks": checkpoint_every, "written": counters["checkpoints"],
                             "resumed_from": resumed_from},
@@ -379,10 +390,24 @@ def simulate(
                         "(capacity %d -> %d) and redid the chunk", int(s.step), float(s.time), capacity,
                         int(np.shape(nb.idx)[-1]))
 
+    def energy_fault(stats):
+        if energy_tolerance is None:
+            return None
+        energy = np.asarray(stats.energy, dtype=np.float64)
+        e0 = counters["energy_initial"] if counters["energy_initial"] is not None else float(energy[0])
+        limit = e0 + energy_tolerance * abs(e0)
+        over = ~(energy <= limit)  # NaN counts as over
+        if not over.any():
+            return None
+        i = int(np.argmax(over))
+        return {"reason": f"energy grew beyond its tolerance (E = {energy[i]:.6g} > E0 = {e0:.6g} + "
+                          f"{energy_tolerance:.3g} |E0|)", "index": i, "time": float(np.asarray(stats.time)[i]),
+                "particle": None, "value": float(energy[i])}
+
     def first_fault(stats, faults):
         codes = np.asarray(faults.code)
         if not codes.any():
-            return None
+            return energy_fault(stats)
         i = int(np.argmax(codes != 0))
         code = int(codes[i])
         particle = int(np.asarray(faults.particle)[i])
@@ -392,8 +417,10 @@ def simulate(
             reason += f" (relative residual {value:.3g})"
         elif code == 5:
             reason += f" (max rho/rho0 - 1 = {value:.3g} > {tolerance:.3g})"
-        return {"reason": reason, "index": i, "time": float(np.asarray(stats.time)[i]),
-                "particle": None if particle < 0 else particle, "value": None if math.isnan(value) else value}
+        fault = {"reason": reason, "index": i, "time": float(np.asarray(stats.time)[i]),
+                 "particle": None if particle < 0 else particle, "value": None if math.isnan(value) else value}
+        energy = energy_fault(stats)
+        return energy if energy is not None and energy["index"] < i else fault
 
     def advance(s, nb):
         """One planned chunk, with the adaptive retries; returns state, list, stats, halvings."""
