@@ -1,0 +1,707 @@
+"""Speed against accuracy: the benchmark suite (chart, stability map, throughput, peers).
+
+Subcommands (each writes ``examples/results/bench_<name>.json`` and ``.png``)::
+
+    python examples/benchmarks.py chart        # wall time against error, both methods, Pareto front
+    python examples/benchmarks.py stability    # time-step factor x resolution: stable, or when and how it failed
+    python examples/benchmarks.py throughput   # particle-steps/s, CG iterations, memory, compile time vs N
+    python examples/benchmarks.py peers [--install]   # SPlisHSPlasH and PySPH beside vsph_jax, one at a time
+    python examples/benchmarks.py all
+
+``--small`` runs each at a size for the test suite (seconds; the figures then mean nothing).
+
+Definitions.
+
+* Time-step factor f: dt = f x the method's default dt (the scene's limits at CFL 0.25: acoustic for
+  wcsph, advective for isph, and the viscous and body-force limits), set directly, so f > 1 goes
+  past every limit.
+* Taylor-Green (Re = 100, periodic unit box, U = 1): at t = 1 the error of the maximum speed against
+  e^{-8 pi^2 t/Re} and the L2 velocity error relative to the analytic field.
+* Dam break (column a x 2a, a = 1 m, 5a tank): front x_max and column height (largest y of the
+  fluid within 1.5 dx of the back wall) every 0.02 s to t = 0.6 s; the error is the largest
+  relative deviation from the reference run, the finest resolution at the smallest factor of the
+  same method (its own error is 0 and it is not drawn); the front against Martin & Moyce (1952)
+  is recorded as well, a method-independent measure.
+* Wall time: the run's time without compilation (``summary["run_time_s"]``); compile time is
+  recorded beside it.
+
+Failures are the solver's own faults (``vsph_jax.driver``): non-finite values, a particle out of the
+domain or through a wall, the pressure solve not converging, the density error beyond the method's
+tolerance (5 % isph, 15 % wcsph), and total energy above 1.05 times the start (``energy_tolerance``).
+A failed run is a result: its time, step and reason are recorded.
+
+Timings on this machine are noisy: each configuration runs alone in this process, one after another;
+throughput quotes medians over repeats; the peer comparison runs each code in turn in one session.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import re
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+RESULTS = HERE / "results"
+REFDATA = HERE / "refdata"
+PEERS_DIR = Path(os.environ.get("VSPH_PEERS_DIR", Path.home() / ".cache" / "vsph_jax" / "peers"))
+ENERGY_TOLERANCE = 0.05
+
+
+# ----------------------------------------------------------------------------------------------- runs
+def machine() -> dict:
+    import jax
+
+    return {"cpu_count": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
+            "jax": jax.__version__, "device": str(jax.devices()[0]), "date": time.strftime("%Y-%m-%d")}
+
+
+def _scene(case: str, resolution, t_end: float, overrides: dict | None = None):
+    from vsph_jax import scenes
+
+    if case == "taylor_green":
+        base = {"dx": str(1.0 / resolution), "t_end": str(t_end), "frame_interval": str(min(0.1, t_end))}
+    elif case in ("dam_break", "dam_break_splishsplash"):
+        base = {"t_end": str(t_end), "frame_interval": "0.02"}
+        if resolution is not None:
+            base["dx"] = str(1.0 / resolution)
+    else:
+        raise ValueError(f"case={case!r}; expected 'taylor_green' or 'dam_break'")
+    return scenes.apply_overrides(scenes.preset(case), base | (overrides or {}))
+
+
+def run_case(case: str, method: str, resolution, factor: float, t_end: float, dtype: str = "float32",
+             energy_tolerance: float | None = ENERGY_TOLERANCE, overrides: dict | None = None,
+             projection_options: dict | None = None) -> dict:
+    """One run; returns its figures (failures included). ``resolution``: particles per unit length."""
+    import dataclasses
+
+    import jax.numpy as jnp
+
+    from vsph_jax import scenes
+    from vsph_jax.driver import SimulationError, simulate
+
+    scene = _scene(case, resolution, t_end, overrides)
+    setup = scenes.build(scene, dtype=getattr(jnp, dtype), method=method)
+    base_dt = setup.dt
+    setup = dataclasses.replace(setup, dt=factor * base_dt)
+    frames = []
+    re_number = scene.reference_speed / scene.viscosity if scene.viscosity else None
+    dx = scene.dx
+
+    def on_frame(_, f):
+        t = float(f["time"])
+        fluid = f["kind"] == 0
+        x, v = f["position"][fluid].astype(np.float64), f["velocity"][fluid].astype(np.float64)
+        row = {"time": t}
+        if case == "taylor_green":
+            decay = math.exp(-8 * math.pi**2 * t / re_number)
+            k = 2 * math.pi
+            ux = -decay * np.cos(k * x[:, 0]) * np.sin(k * x[:, 1])
+            uy = decay * np.sin(k * x[:, 0]) * np.cos(k * x[:, 1])
+            row["l2_error"] = math.sqrt(np.mean((v[:, 0] - ux) ** 2 + (v[:, 1] - uy) ** 2) / np.mean(ux**2 + uy**2))
+            row["max_speed_error"] = float(np.max(np.linalg.norm(v, axis=1))) / decay - 1.0
+        else:
+            row["front"] = float(x[:, 0].max())
+            near = x[:, 0] < 1.5 * dx
+            row["height"] = float(x[near, 1].max()) if near.any() else float("nan")
+        frames.append(row)
+
+    history = []
+    t0 = time.perf_counter()
+    failure, summary = None, None
+    try:
+        result = simulate(setup, method=method, on_frame=on_frame, energy_tolerance=energy_tolerance,
+                          on_chunk=history.append, projection_options=projection_options)
+        summary = result.summary
+    except SimulationError as err:
+        failure = {"reason": err.reason, "step": err.step, "time": err.time, "particle": err.particle}
+        summary = err.summary
+    wall = time.perf_counter() - t0
+    out = {"case": case, "method": method, "resolution": resolution, "dx": dx, "factor": factor,
+           "dt": factor * base_dt, "dt_default": base_dt, "t_end": t_end, "particles": setup.n_fluid + setup.n_wall,
+           "fluid": setup.n_fluid, "wall_time_s": wall, "failure": failure, "frames": frames,
+           "max_compression": max((h["max_compression"] for h in history), default=None)}
+    if summary is not None:
+        out.update(steps=summary["steps"] if failure is None else failure["step"], run_time_s=summary["run_time_s"],
+                   compile_time_s=summary["compile_time_s"])
+    return out
+
+
+# ----------------------------------------------------------------------------------------------- errors
+def read_csv(name):
+    path = REFDATA / name
+    if not path.exists():
+        return None
+    rows = [line for line in path.read_text().splitlines() if line and not line.startswith("#")]
+    return np.array([[float(v) for v in r.split(",")] for r in rows[1:]])
+
+
+def tgv_error_at(run: dict, t: float):
+    """(max-speed error, L2 error) at the frame nearest t, or None if the run did not reach t."""
+    rows = [f for f in run["frames"] if abs(f["time"] - t) < 1e-6 * max(1.0, t)]
+    if run["failure"] is not None or not rows:
+        return None
+    return abs(rows[0]["max_speed_error"]), rows[0]["l2_error"]
+
+
+def dam_error(run: dict, ref: dict, key: str):
+    """Largest |run - ref| / ref of ``key`` (front or height) over the common frames after t = 0."""
+    if run["failure"] is not None or ref is None:
+        return None
+    t = np.array([f["time"] for f in run["frames"]])
+    y = np.array([f[key] for f in run["frames"]])
+    tr = np.array([f["time"] for f in ref["frames"]])
+    yr = np.array([f[key] for f in ref["frames"]])
+    keep = (tr > 0) & (tr <= t.max() + 1e-9) & np.isfinite(yr)
+    if not keep.any():
+        return None
+    yi = np.interp(tr[keep], t, y)
+    return float(np.max(np.abs(yi - yr[keep]) / np.abs(yr[keep])))
+
+
+def dam_error_vs_martin_moyce(run: dict, a: float = 1.0):
+    data = read_csv("dambreak_martin_moyce_n2_2_a2.25in_tables_front.csv")
+    if data is None or run["failure"] is not None:
+        return None
+    t = np.array([f["time"] for f in run["frames"]]) * math.sqrt(2 * 9.81 / a)
+    z = np.array([f["front"] for f in run["frames"]]) / a
+    keep = (data[:, 0] > 0) & (data[:, 0] <= t.max())
+    if not keep.any():
+        return None
+    zi = np.interp(data[keep, 0], t, z)
+    return float(np.max(np.abs(zi - data[keep, 1]) / data[keep, 1]))
+
+
+def pareto(points):
+    """Indices of the points (cost, error) not dominated by another (lower or equal in both)."""
+    front = []
+    for i, (c, e) in enumerate(points):
+        if not any((c2 <= c and e2 <= e) and (c2 < c or e2 < e) for j, (c2, e2) in enumerate(points) if j != i):
+            front.append(i)
+    return sorted(front, key=lambda i: points[i][0])
+
+
+# ----------------------------------------------------------------------------------------------- chart
+def chart(args) -> dict:
+    if args.small:
+        tgv_res, dam_res, factors, t_tgv, t_dam = [10, 14], [8, 10], [1.0, 2.0], 0.1, 0.1
+    else:
+        tgv_res, dam_res, factors, t_tgv, t_dam = [20, 30, 50], [10, 20, 30], [0.5, 1.0, 2.0, 4.0], 1.0, 0.6
+    runs = []
+    for method in args.methods:
+        for n in tgv_res:
+            for f in factors:
+                r = run_case("taylor_green", method, n, f, t_tgv, args.dtype)
+                err = tgv_error_at(r, t_tgv)
+                r["error"] = None if err is None else {"max_speed": err[0], "l2": err[1]}
+                runs.append(r)
+                _say(r, "" if err is None else f"speed err {err[0]:.3g}, L2 {err[1]:.3g}")
+        dam = []
+        for n in dam_res:
+            for f in factors:
+                r = run_case("dam_break", method, n, f, t_dam, args.dtype)
+                dam.append(r)
+                _say(r)
+        ok = [r for r in dam if r["failure"] is None]
+        ref = None
+        if ok:
+            finest = max(r["resolution"] for r in ok)
+            ref = min((r for r in ok if r["resolution"] == finest), key=lambda r: r["factor"])
+        for r in dam:
+            r["reference"] = r is ref
+            r["error"] = None if (r is ref or ref is None or r["failure"]) else {
+                "front": dam_error(r, ref, "front"), "height": dam_error(r, ref, "height"),
+                "reference": {"resolution": ref["resolution"], "factor": ref["factor"]}}
+            r["front_vs_martin_moyce"] = dam_error_vs_martin_moyce(r)
+        runs.extend(dam)
+    panels = {"taylor_green_l2": ("taylor_green", lambda r: r["error"]["l2"]),
+              "taylor_green_max_speed": ("taylor_green", lambda r: r["error"]["max_speed"]),
+              "dam_break_front": ("dam_break", lambda r: r["error"]["front"]),
+              "dam_break_height": ("dam_break", lambda r: r["error"]["height"]),
+              "dam_break_front_vs_martin_moyce": ("dam_break", lambda r: r["front_vs_martin_moyce"])}
+    fronts = {}
+    for name, (case, get) in panels.items():
+        pts = [(r["run_time_s"], get(r), r) for r in runs
+               if r["case"] == case and r["error"] is not None and get(r) is not None and get(r) > 0]
+        idx = pareto([(c, e) for c, e, _ in pts])
+        fronts[name] = [{"method": pts[i][2]["method"], "resolution": pts[i][2]["resolution"],
+                         "factor": pts[i][2]["factor"], "run_time_s": pts[i][0], "error": pts[i][1]} for i in idx]
+    report = {"benchmark": "speed against accuracy", "machine": machine(), "dtype": args.dtype,
+              "energy_tolerance": ENERGY_TOLERANCE, "t_end": {"taylor_green": t_tgv, "dam_break": t_dam},
+              "runs": [_strip(r) for r in runs], "pareto": fronts}
+    _plot_chart(report, args.out / "bench_chart.png", panels)
+    return report
+
+
+def _plot_chart(report, path, panels):
+    plt = _pyplot()
+    names = list(panels)
+    fig, axes = plt.subplots(1, len(names), figsize=(4.2 * len(names), 4))
+    colors = {"wcsph": "tab:blue", "isph": "tab:red"}
+    for ax, name in zip(axes, names):
+        case, get = panels[name]
+        for method in ("wcsph", "isph"):
+            rows = [r for r in report["runs"] if r["case"] == case and r["method"] == method and r["error"] is not None
+                    and get(r) is not None and get(r) > 0]
+            if not rows:
+                continue
+            ax.loglog([r["run_time_s"] for r in rows], [get(r) for r in rows], "o", color=colors[method],
+                      label=method, alpha=0.8)
+            for r in rows:
+                ax.annotate(f"{r['resolution']}/{r['factor']:g}", (r["run_time_s"], get(r)), fontsize=6)
+        front = report["pareto"][name]
+        if front:
+            ax.loglog([p["run_time_s"] for p in front], [p["error"] for p in front], "k--", lw=1, label="Pareto front")
+        failed = sum(1 for r in report["runs"] if r["case"] == case and r["failure"] is not None)
+        ax.set(xlabel="run time (s, compile excluded)", ylabel="error", title=f"{name}\n({failed} runs failed)")
+        ax.title.set_fontsize(8)
+        ax.legend(fontsize=7)
+    fig.suptitle("labels: resolution / time-step factor", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+# ----------------------------------------------------------------------------------------------- stability
+def stability(args) -> dict:
+    if args.small:
+        dam_res, tgv_res, factors, t_dam, t_tgv = [8], [10], [1.0, 8.0], 0.1, 0.2
+    else:
+        dam_res, tgv_res, factors, t_dam, t_tgv = [10, 20, 30], [20, 30, 50], [0.5, 1.0, 2.0, 4.0, 8.0], 1.0, 10.0
+    runs = []
+    for method in args.methods:
+        for case, res, t_end in (("dam_break", dam_res, t_dam), ("taylor_green", tgv_res, t_tgv)):
+            for n in res:
+                for f in factors:
+                    r = run_case(case, method, n, f, t_end, args.dtype)
+                    r["shifting"] = False
+                    runs.append(r)
+                    _say(r)
+    report = {"benchmark": "stability map", "machine": machine(), "dtype": args.dtype,
+              "energy_tolerance": ENERGY_TOLERANCE, "t_end": {"dam_break": t_dam, "taylor_green": t_tgv},
+              "particle_shifting": "not available: no working shifting option exists yet (issue 3); every run is "
+                                   "without shifting",
+              "runs": [_strip(r, keep_frames=False) for r in runs]}
+    _plot_stability(report, args.out / "bench_stability.png", args.methods, factors)
+    return report
+
+
+def _failure_kind(reason: str | None) -> str:
+    if reason is None:
+        return "stable"
+    table = [("non-finite", "NaN"), ("left the domain", "left domain"), ("crossed a wall", "through wall"),
+             ("did not converge", "CG"), ("density error", "density"), ("energy grew", "energy")]
+    return next((short for key, short in table if key in reason), "other")
+
+
+def _plot_stability(report, path, methods, factors):
+    plt = _pyplot()
+    cases = ("dam_break", "taylor_green")
+    fig, axes = plt.subplots(len(methods), 2, figsize=(11, 3.2 * len(methods)), squeeze=False)
+    for i, method in enumerate(methods):
+        for j, case in enumerate(cases):
+            ax = axes[i][j]
+            rows = [r for r in report["runs"] if r["method"] == method and r["case"] == case]
+            res = sorted({r["resolution"] for r in rows})
+            for r in rows:
+                x, y = factors.index(r["factor"]), res.index(r["resolution"])
+                kind = _failure_kind(None if r["failure"] is None else r["failure"]["reason"])
+                ok = kind == "stable"
+                ax.add_patch(plt.Rectangle((x - 0.5, y - 0.5), 1, 1, color="#9c9" if ok else "#e99"))
+                text = "stable" if ok else f"{kind}\nt={r['failure']['time']:.3g}"
+                ax.text(x, y, text, ha="center", va="center", fontsize=7)
+            ax.set_xlim(-0.5, len(factors) - 0.5)
+            ax.set_ylim(-0.5, len(res) - 0.5)
+            ax.set_xticks(range(len(factors)), [f"{f:g}" for f in factors])
+            ax.set_yticks(range(len(res)), [str(n) for n in res])
+            ax.set(xlabel="time-step factor (x default dt)", ylabel="particles per unit length",
+                   title=f"{method}, {case}, to t = {report['t_end'][case]:g} s")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+# ----------------------------------------------------------------------------------------------- throughput
+class _Counter:
+    calls = 0
+
+
+def _measure_throughput(method: str, n: int, dim: int, steps: int, repeats: int, dtype: str) -> dict:
+    """Step time at the start of a dam break (from rest, after the starting pressure)."""
+    import resource
+
+    import jax
+    import jax.numpy as jnp
+
+    from vsph_jax import driver, scenes
+    from vsph_jax.neighbors import neighbor_search
+    from vsph_jax.projection import ConjugateGradient
+
+    name = "dam_break" if dim == 2 else "dam_break_3d"
+    scene = scenes.apply_overrides(scenes.preset(name), {"dx": str(1.0 / n)})
+    setup = scenes.build(scene, dtype=getattr(jnp, dtype), method=method)
+    system = setup.system
+    search = neighbor_search(system.space, setup.cutoff, setup.skin, format="dense" if method == "isph" else "sparse")
+    t0 = time.perf_counter()
+    nbrs = search.allocate(setup.state.position)
+    allocate_s = time.perf_counter() - t0
+    dt = jnp.asarray(setup.dt, getattr(jnp, dtype))
+
+    def build(options):
+        init, step = driver.make_step(method, search, options)
+        state = setup.state
+        if init is not None:
+            state, _ = jax.jit(init)(state, nbrs, system, dt)
+        return state, driver.chunk_function(step, steps)
+
+    state, chunk = build(None)
+    t0 = time.perf_counter()
+    compiled = chunk.lower(state, nbrs, system, dt).compile()
+    compile_s = time.perf_counter() - t0
+    times = []
+    s, nb = state, nbrs
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        s, nb, stats = compiled(s, nb, system, dt)
+        jax.block_until_ready(s.position)
+        times.append(time.perf_counter() - t0)
+        if bool(jnp.any(stats.overflow)):
+            raise RuntimeError(f"neighbour list overflowed at N = {setup.n_fluid + setup.n_wall}")
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    cg = None
+    if method == "isph":
+        # a separate pass with the operator counting its applications (host callback: not timed)
+        def count():
+            _Counter.calls += 1
+
+        class Counting(ConjugateGradient):
+            def solve(self, operator, rhs, diagonal, n_, scale):
+                def op(v):
+                    jax.debug.callback(count)
+                    return operator(v)
+
+                return super().solve(op, rhs, diagonal, n_, scale)
+
+        tol = 1e-6 if dtype == "float64" else 1e-3
+        reg = 1e-10 if dtype == "float64" else 1e-6
+        _, counted = build({"solver": Counting(tol=tol, regularization=reg)})
+        _Counter.calls = 0
+        out = counted(state, nbrs, system, dt)
+        jax.block_until_ready(out[0].position)
+        # per solve: one application for r0 = b - A x0, one per iteration, one for the true residual
+        cg = _Counter.calls / steps - 2
+    n_total = setup.n_fluid + setup.n_wall
+    step_s = float(np.median(times)) / steps
+    return {"method": method, "dimension": dim, "particles": n_total, "fluid": setup.n_fluid, "dtype": dtype,
+            "steps_per_sample": steps, "samples": repeats, "step_ms_median": 1e3 * step_s,
+            "particle_steps_per_s": n_total / step_s, "us_per_particle_step": 1e6 * step_s / n_total,
+            "cg_iterations_per_step": cg, "compile_s": compile_s, "neighbor_allocate_s": allocate_s,
+            "peak_rss_mb": peak, "neighbor_capacity": int(np.shape(nbrs.idx)[-1])}
+
+
+def _first_step_time() -> dict:
+    """Seconds from a fresh process's start to the end of the first chunk of the default scene."""
+    code = ("import time; t0 = time.time()\n"
+            "from vsph_jax import scenes, driver\n"
+            "t1 = time.time()\n"
+            "s = scenes.build(scenes.preset('dam_break'))\n"
+            "r = driver.simulate(s, method='wcsph', t_end=s.dt * 10, frame_interval=None)\n"
+            "t2 = time.time()\n"
+            "print(t1 - t0, t2 - t0, r.summary['compile_time_s'])\n")
+    t0 = time.time()
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    total = time.time() - t0
+    imp, first, comp = (float(v) for v in out.stdout.split()[-3:])
+    return {"scene": "dam_break", "method": "wcsph", "process_wall_s": total, "import_s": imp,
+            "to_end_of_first_chunk_s": first, "compile_s": comp, "target_s": 30.0}
+
+
+def throughput(args) -> dict:
+    if args.small:
+        sizes = {"wcsph": [10, 14], "isph": [10, 14]}
+        three_d, steps, repeats = 5, 3, 2
+    else:
+        sizes = {"wcsph": [16, 32, 71, 160, 316], "isph": [16, 32, 71, 160, 316]}
+        three_d, steps, repeats = 20, 10, 3
+    rows = []
+    for method in args.methods:
+        for n in sizes[method] + [("3d", three_d)]:
+            dim, res = (3, n[1]) if isinstance(n, tuple) else (2, n)
+            steps_here = steps if res < 200 else max(2, steps // 3)
+            code = (f"import json, sys; sys.path.insert(0, {str(HERE)!r}); import benchmarks as b; "
+                    f"print('ROW', json.dumps(b._measure_throughput({method!r}, {res}, {dim}, {steps_here}, "
+                    f"{repeats}, {args.dtype!r})))")
+            proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+            line = [x for x in proc.stdout.splitlines() if x.startswith("ROW ")]
+            if proc.returncode != 0 or not line:
+                row = {"method": method, "dimension": dim, "resolution": res,
+                       "error": (proc.stderr.strip().splitlines() or ["?"])[-1]}
+            else:
+                row = json.loads(line[0][4:])
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    first = _first_step_time()
+    print("first step:", first, flush=True)
+    flat = {}
+    for method in args.methods:
+        per = [r["us_per_particle_step"] for r in rows if r["method"] == method and r.get("dimension") == 2
+               and "us_per_particle_step" in r]
+        flat[method] = None if not per else max(per) / min(per)
+    report = {"benchmark": "throughput", "machine": machine(), "dtype": args.dtype, "scene": "dam_break from rest",
+              "rows": rows, "first_step": first, "flatness_max_over_min_2d": flat, "flatness_target": 1.5}
+    _plot_throughput(report, args.out / "bench_throughput.png")
+    return report
+
+
+def _plot_throughput(report, path):
+    plt = _pyplot()
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 4))
+    for method, c in (("wcsph", "tab:blue"), ("isph", "tab:red")):
+        rows = [r for r in report["rows"] if r["method"] == method and r.get("dimension") == 2 and "particles" in r]
+        if not rows:
+            continue
+        n = [r["particles"] for r in rows]
+        a1.loglog(n, [r["us_per_particle_step"] for r in rows], "o-", color=c, label=f"{method} 2D")
+        rows3 = [r for r in report["rows"] if r["method"] == method and r.get("dimension") == 3 and "particles" in r]
+        a1.loglog([r["particles"] for r in rows3], [r["us_per_particle_step"] for r in rows3], "s", color=c,
+                  label=f"{method} 3D")
+        if method == "isph":
+            a2.semilogx(n, [r["cg_iterations_per_step"] for r in rows], "o-", color=c, label="CG iterations / step")
+    a1.set(xlabel="particles", ylabel="microseconds per particle-step", title="step cost (CPU)")
+    a2.set(xlabel="particles", ylabel="CG iterations per step", title="isph pressure solve")
+    a1.legend(fontsize=8)
+    a2.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+# ----------------------------------------------------------------------------------------------- peers
+SPLISHSPLASH_SCENE = {
+    "Configuration": {"pause": False, "stopAt": 1.0, "sim2D": True, "particleRadius": 0.01, "simulationMethod": 4,
+                      "gravitation": [0, -9.81, 0], "cflMethod": 1, "cflFactor": 1, "cflMaxTimeStepSize": 0.005,
+                      "boundaryHandlingMethod": 0, "enableVTKExport": True, "dataExportFPS": 10,
+                      "particleAttributes": "velocity;density",
+                      "DFSPH": {"minIterations": 2, "maxIterations": 100, "maxError": 0.1, "maxIterationsV": 100,
+                                "maxErrorV": 0.1, "enableDivergenceSolver": True},
+                      "IISPH": {"minIterations": 2, "maxIterations": 100, "maxError": 0.1}},
+    "Materials": [{"id": "Fluid", "density0": 1000, "viscosityMethod": 1, "Standard viscosity": {"viscosity": 0.01}}],
+    # a 5 x 3 m box (the unit box scaled, inside out: a wall); the column 0.98 x 1.98 m at its left wall,
+    # 49 x 99 = 4,851 particles of radius 0.01 (the sampling needs end = 0.99 / 1.99 to give 49 and 99)
+    "RigidBodies": [{"geometryFile": None, "translation": [2.5, 1.5, 0], "rotationAxis": [1, 0, 0],
+                     "rotationAngle": 0, "scale": [5, 3, 1], "isDynamic": False, "isWall": True, "mapInvert": True,
+                     "mapThickness": 0.0, "mapResolution": [30, 30, 20]}],
+    "FluidBlocks": [{"denseMode": 0, "start": [0.0, 0.0, -1], "end": [0.99, 1.99, 1],
+                     "translation": [0.01, 0.01, 0.0], "scale": [1, 1, 1]}],
+}
+
+
+def install_peers(peers_dir: Path) -> None:
+    """Each peer into its own virtual environment (PEERS.md: what was seen installing them here)."""
+    peers_dir.mkdir(parents=True, exist_ok=True)
+    plans = {"splishsplash": [["pysplishsplash", "meshio"]],
+             "pysph": [["-U", "pip", "setuptools", "wheel"], ["pysph", "matplotlib", "scipy"]]}
+    for name, installs in plans.items():
+        venv = peers_dir / name
+        if (venv / "bin" / "python").exists():
+            continue
+        subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
+        for pkgs in installs:
+            subprocess.run([str(venv / "bin" / "pip"), "install", "-q", *pkgs], check=True)
+
+
+def _splishsplash(method_id: int, max_dt: float, workdir: Path, t_end: float) -> dict | None:
+    venv = PEERS_DIR / "splishsplash"
+    splash = venv / "bin" / "splash"
+    if not splash.exists():
+        return None
+    scene = json.loads(json.dumps(SPLISHSPLASH_SCENE))
+    scene["Configuration"].update(simulationMethod=method_id, cflMaxTimeStepSize=max_dt, stopAt=t_end)
+    scene["RigidBodies"][0]["geometryFile"] = str(venv / "bin" / "data" / "models" / "UnitBox.obj")
+    if workdir.exists():
+        shutil.rmtree(workdir)
+    workdir.mkdir(parents=True)
+    (workdir / "scene.json").write_text(json.dumps(scene, indent=1))
+    env = dict(os.environ, LD_PRELOAD="/lib/x86_64-linux-gnu/libGLdispatch.so.0")
+    t0 = time.perf_counter()
+    proc = subprocess.run([str(splash), "--no-gui", "--no-initial-pause", "--output-dir", str(workdir / "out"),
+                           str(workdir / "scene.json")], capture_output=True, text=True, env=env)
+    wall = time.perf_counter() - t0
+    log = proc.stdout + proc.stderr
+
+    def number(pattern):
+        m = re.search(pattern, log)
+        return float(m.group(1)) if m else None
+
+    front_code = ("import glob, json, re, meshio\n"
+                  "rows = []\n"
+                  f"for f in glob.glob({str(workdir / 'out' / 'vtk' / 'ParticleData_Fluid_*.vtk')!r}):\n"
+                  "    k = int(re.findall(r'_(\\d+)\\.vtk', f)[0]); p = meshio.read(f).points\n"
+                  "    rows.append((k, float(p[:, 0].max()), float(p[:, 1].max()), int(len(p))))\n"
+                  "print(json.dumps(sorted(rows)))\n")
+    fr = subprocess.run([str(venv / "bin" / "python"), "-c", front_code], capture_output=True, text=True)
+    rows = json.loads(fr.stdout) if fr.returncode == 0 and fr.stdout.strip() else []
+    fps = scene["Configuration"]["dataExportFPS"]
+    mean_dt = number(r"Average number: Time step size: ([0-9.eE+-]+)")
+    return {"code": "SPlisHSPlasH", "method": {4: "DFSPH", 3: "IISPH"}[method_id], "max_dt": max_dt,
+            "returncode": proc.returncode, "wall_time_s": wall, "fluid": rows[0][3] if rows else None,
+            "mean_dt": mean_dt, "steps": None if not mean_dt else int(round(t_end / mean_dt)),
+            "pressure_iterations_per_step": number(r"Average number: (?:DFSPH|IISPH) - iterations: ([0-9.eE+-]+)"),
+            "front": [{"time": (k - 1) / fps, "front": x} for k, x, _, _ in rows],
+            "max_height": max((y for _, _, y, _ in rows), default=None)}
+
+
+def _pysph(example: str, extra: list, workdir: Path) -> dict | None:
+    venv = PEERS_DIR / "pysph"
+    exe = venv / "bin" / "pysph"
+    if not exe.exists():
+        return None
+    if workdir.exists():
+        shutil.rmtree(workdir)
+    # a first run compiles C++ for minutes and caches it in ~/.pysph: warm it with a tiny end time
+    subprocess.run([str(exe), "run", example, *extra[:-2], "--tf", "1e-4", "-d", str(workdir / "warm"),
+                    "--disable-output", "-q"], capture_output=True, text=True)
+    t0 = time.perf_counter()
+    proc = subprocess.run([str(exe), "run", example, *extra, "-d", str(workdir / "out"), "-q"], capture_output=True,
+                          text=True)
+    wall = time.perf_counter() - t0
+    return {"code": "PySPH", "example": example, "args": extra, "returncode": proc.returncode, "wall_time_s": wall,
+            "out": str(workdir / "out"), "stderr_tail": proc.stderr[-500:] if proc.returncode else ""}
+
+
+def _pysph_dam_front(out: str) -> dict:
+    code = ("import json, sys\n"
+            "from pysph.solver.utils import get_files, load\n"
+            f"files = get_files({out!r})\n"
+            "rows = []\n"
+            "for f in files:\n"
+            "    d = load(f); a = d['arrays']['fluid']; t = float(d['solver_data']['t'])\n"
+            "    rows.append({'time': t, 'front': float(a.x.max()), 'fluid': int(a.get_number_of_particles()),\n"
+            "                 'dt': float(d['solver_data']['dt']), 'count': int(d['solver_data']['count'])})\n"
+            "walls = [k for k in load(files[0])['arrays'] if k != 'fluid']\n"
+            "n_w = sum(load(files[0])['arrays'][k].get_number_of_particles() for k in walls)\n"
+            "print(json.dumps({'rows': rows, 'wall_particles': n_w}))\n")
+    proc = subprocess.run([str(PEERS_DIR / "pysph" / "bin" / "python"), "-c", code], capture_output=True, text=True)
+    return json.loads(proc.stdout) if proc.returncode == 0 else {"error": proc.stderr[-500:]}
+
+
+def _pysph_tgv_errors(out: str) -> dict:
+    code = ("import json, numpy as np, glob\n"
+            f"f = glob.glob({out!r} + '/results.npz')[0]\n"
+            "d = np.load(f)\n"
+            "t = d['t']; decay = d['decay']; ex = d['decay_ex']\n"
+            "err = np.abs(decay / ex - 1)\n"
+            "print(json.dumps({'t': t.tolist(), 'max_speed_error': err.tolist(), 'keys': list(d.keys()),\n"
+            "                  'l1': d['l1'].tolist() if 'l1' in d else None}))\n")
+    proc = subprocess.run([str(PEERS_DIR / "pysph" / "bin" / "python"), "-c", code], capture_output=True, text=True)
+    return json.loads(proc.stdout) if proc.returncode == 0 else {"error": proc.stderr[-500:]}
+
+
+def peers(args) -> dict:
+    if args.install:
+        install_peers(PEERS_DIR)
+    t_end = 0.2 if args.small else 1.0
+    work = Path(args.work)
+    results = {"splishsplash": [], "pysph": [], "vsph_jax": []}
+    # vsph_jax: the projection at SPlisHSPlasH's geometry (dam_break_splishsplash), default and doubled dt
+    for f in ([1.0] if args.small else [1.0, 2.0]):
+        r = run_case("dam_break_splishsplash", "isph", None, f, t_end, args.dtype)
+        results["vsph_jax"].append(_strip(r) | {"front": [{"time": x["time"], "front": x["front"]} for x in r["frames"]]})
+        _say(r)
+    for method_id, max_dt in ((4, 0.005), (3, 0.001)):
+        r = _splishsplash(method_id, max_dt, work / f"splash_{method_id}", t_end)
+        if r is None:
+            print("SPlisHSPlasH not installed (run with --install); skipped", flush=True)
+            break
+        results["splishsplash"].append(r)
+        print({k: r[k] for k in ("method", "wall_time_s", "steps", "fluid")}, flush=True)
+    # vsph_jax on PySPH's dam_break_2d geometry is not built: PySPH's case is compared at its own count
+    if not args.small:
+        r = _pysph("dam_break_2d", ["--scheme", "sisph", "--openmp", "--tf", str(t_end)], work / "pysph_dam")
+        if r is None:
+            print("PySPH not installed (run with --install); skipped", flush=True)
+        else:
+            r["front"] = _pysph_dam_front(r["out"])
+            results["pysph"].append(r)
+            print({k: r[k] for k in ("example", "wall_time_s", "returncode")}, flush=True)
+            r = _pysph("taylor_green", ["--scheme", "sisph", "--re", "100", "--nx", "50", "--openmp", "--tf", "2.0"],
+                       work / "pysph_tgv")
+            r["errors"] = _pysph_tgv_errors(r["out"])
+            results["pysph"].append(r)
+            print({k: r[k] for k in ("example", "wall_time_s", "returncode")}, flush=True)
+        for method in args.methods:
+            r = run_case("taylor_green", method, 50, 1.0, 2.0, args.dtype)
+            e = tgv_error_at(r, 2.0)
+            results["vsph_jax"].append(_strip(r) | {"error_at_2": e, "max_speed_error_max": max(
+                (abs(x["max_speed_error"]) for x in r["frames"]), default=None)})
+            _say(r)
+    report = {"benchmark": "peers", "machine": machine(), "t_end_dam_break": t_end, "results": results}
+    _plot_peers(report, args.out / "bench_peers.png")
+    return report
+
+
+def _plot_peers(report, path):
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for r in report["results"]["vsph_jax"]:
+        if r["case"] == "dam_break_splishsplash" and r.get("front"):
+            ax.plot([p["time"] for p in r["front"]], [p["front"] for p in r["front"]],
+                    label=f"vsph_jax isph dt x{r['factor']:g} ({r['wall_time_s']:.0f} s)")
+    for r in report["results"]["splishsplash"]:
+        if r["front"]:
+            ax.plot([p["time"] for p in r["front"]], [p["front"] for p in r["front"]], "o--",
+                    label=f"SPlisHSPlasH {r['method']} ({r['wall_time_s']:.1f} s)")
+    ax.set(xlabel="t (s)", ylabel="front x (m)", title="dam break, 4,851 fluid particles")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+# ----------------------------------------------------------------------------------------------- common
+def _strip(r: dict, keep_frames: bool = True) -> dict:
+    return r if keep_frames else {k: v for k, v in r.items() if k != "frames"}
+
+
+def _say(r, extra=""):
+    status = "ok" if r["failure"] is None else f"FAILED at t = {r['failure']['time']:.3g}: {r['failure']['reason']}"
+    print(f"{r['case']} {r['method']} res {r['resolution']} f {r['factor']:g}: {r.get('steps')} steps, "
+          f"{r.get('run_time_s', float('nan')):.2f} s run, {status} {extra}", flush=True)
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("what", choices=("chart", "stability", "throughput", "peers", "all"))
+    ap.add_argument("--methods", nargs="+", default=["wcsph", "isph"], choices=("wcsph", "isph"))
+    ap.add_argument("--dtype", default="float32", choices=("float32", "float64"))
+    ap.add_argument("--small", action="store_true", help="tiny sizes (the test suite)")
+    ap.add_argument("--install", action="store_true", help="peers: install each peer into its own venv first")
+    ap.add_argument("--work", default="/tmp/vsph_peers_work", help="peers: scratch folder for their outputs")
+    ap.add_argument("--out", type=Path, default=RESULTS)
+    args = ap.parse_args(argv)
+    args.out.mkdir(parents=True, exist_ok=True)
+    todo = ("chart", "stability", "throughput", "peers") if args.what == "all" else (args.what,)
+    for what in todo:
+        report = {"chart": chart, "stability": stability, "throughput": throughput, "peers": peers}[what](args)
+        path = args.out / f"bench_{what}.json"
+        path.write_text(json.dumps(report, indent=1))
+        print(f"wrote {path} and .png", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
