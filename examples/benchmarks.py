@@ -5,6 +5,7 @@ Subcommands (each writes ``examples/results/bench_<name>.json`` and ``.png``)::
     python examples/benchmarks.py chart        # wall time against error, both methods, Pareto front
     python examples/benchmarks.py stability    # time-step factor x resolution: stable, or when and how it failed
     python examples/benchmarks.py throughput   # particle-steps/s, CG iterations, memory, compile time vs N
+    python examples/benchmarks.py profile      # where a projection step's time goes (4,851 fluid particles)
     python examples/benchmarks.py peers [--install]   # SPlisHSPlasH and PySPH beside vsph_jax, one at a time
     python examples/benchmarks.py all
 
@@ -482,6 +483,111 @@ def _plot_throughput(report, path):
     fig.savefig(path, dpi=110)
 
 
+# ----------------------------------------------------------------------------------------------- profile
+def profile(args) -> dict:
+    """Where a projection step's time goes, at SPlisHSPlasH's dam break (4,851 fluid particles), t = 0.3 s.
+
+    Each part is its own jitted function, timed as the median of repeats; parts that need the pressure
+    system build it inside and the build's time is subtracted. The CG time is the solve of the step's
+    right-hand side without its free-surface (Dirichlet) part, at the step's tolerance and scale;
+    'whole step' is one whole step, timed the same way.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from vsph_jax import driver, scenes
+    from vsph_jax import projection as P
+    from vsph_jax.lagrangian import rayleigh_dissipation
+    from vsph_jax.neighbors import neighbor_search, pairs_of
+
+    scene = _scene("dam_break_splishsplash", None, 1.0)
+    if args.small:
+        scene = scenes.apply_overrides(scene, {"dx": "0.1"})
+    setup = scenes.build(scene, dtype=getattr(jnp, args.dtype), method="isph")
+    system, dt = setup.system, jnp.asarray(setup.dt, getattr(jnp, args.dtype))
+    rows = {}
+    for fmt in ("dense", "sparse"):
+        search = neighbor_search(system.space, setup.cutoff, setup.skin, format=fmt)
+        nbrs = search.allocate(setup.state.position)
+        init, step = driver.make_step("isph", search)
+        state, _ = jax.jit(init)(setup.state, nbrs, system, dt)
+        warm = 30 if args.small else 300
+        state, nbrs, _ = driver.chunk_function(step, warm)(state, nbrs, system, dt)
+        x, v, p = state.position, state.velocity, state.pressure_half
+        repeats = 7
+
+        def timed(fn, *a):
+            f = jax.jit(fn)
+            jax.block_until_ready(f(*a))
+            ts = []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                jax.block_until_ready(f(*a))
+                ts.append(time.perf_counter() - t0)
+            return 1e3 * float(np.median(ts))
+
+        def ps_of(x, nb):
+            return P.pressure_system(x, system, pairs_of(nb), dt, 0.95, 0.05)
+
+        def system_build(x, nb):
+            ps = ps_of(x, nb)
+            return ps.rho, ps.jacobi_diagonal(), ps.stab_w
+
+        def rhs_of(ps, x, nb, with_scale=False):
+            force = P.explicit_force(x, v, p, system, pairs_of(nb), ps)
+            fluid = system.particles.fluid[:, None]
+            vt = jnp.where(fluid, v + dt * force / system.particles.mass[:, None], v)
+            b = ps.restrict(ps.weight * ps.density_rate(vt + v))
+            if not with_scale:
+                return b
+            # the step's convergence scale (projection.fractional_step's rhs_scale)
+            speed = jnp.linalg.norm(vt, axis=-1) + jnp.linalg.norm(v, axis=-1)
+            typical = ps.restrict(ps.weight * system.model.rest_density * speed / system.model.h)
+            return b, jnp.linalg.norm(jnp.where(ps.constrained, typical, 0.0))
+
+        def with_cg(x, nb):
+            ps = ps_of(x, nb)
+            b, scale = rhs_of(ps, x, nb, with_scale=True)
+            y, info = P.ConjugateGradient(tol=1e-3 if args.dtype == "float32" else 1e-6).solve(
+                ps.apply, jnp.where(ps.constrained, b, 0.0), ps.jacobi_diagonal(), b.shape[0], scale)
+            return y, info.residual
+
+        def one_apply(x, nb):
+            ps = ps_of(x, nb)
+            return ps.apply(ps.rho)
+
+        build = timed(system_build, x, nbrs)
+        parts = {
+            "neighbour update": timed(lambda x, nb: search.update(x, nb).idx, x, nbrs),
+            "pressure system (density, linearisation, Jacobi diagonal, stabilisation)": build,
+            "predictor forces (gravity, pressure by G^T, Rayleigh viscosity)":
+                timed(lambda x, nb: rhs_of(ps_of(x, nb), x, nb), x, nbrs) - build,
+            "of which Rayleigh viscosity": timed(lambda x, nb: jax.grad(rayleigh_dissipation, argnums=1)(
+                x, v, system, pairs_of(nb), ps_of(x, nb).rho), x, nbrs) - timed(lambda x, nb: ps_of(x, nb).rho, x, nbrs),
+            "one operator application": timed(one_apply, x, nbrs) - build,
+            "CG solve": timed(with_cg, x, nbrs) - timed(lambda x, nb: rhs_of(ps_of(x, nb), x, nb), x, nbrs),
+            "whole step": timed(lambda s, nb: step(s, nb, system, dt)[0].position, state, nbrs),
+        }
+        rows[fmt] = parts
+        print(fmt, json.dumps(parts, indent=1), flush=True)
+    report = {"benchmark": "projection step profile", "machine": machine(), "dtype": args.dtype,
+              "scene": scene.name, "particles": setup.n_fluid + setup.n_wall, "fluid": setup.n_fluid,
+              "state_time_s": float(state.time), "ms": rows}
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    names = [k for k in rows["dense"] if k != "whole step"]
+    for i, fmt in enumerate(("dense", "sparse")):
+        ax.barh([j + 0.4 * i for j in range(len(names))], [rows[fmt][k] for k in names], height=0.4, label=fmt)
+    ax.set_yticks([j + 0.2 for j in range(len(names))], [n[:48] for n in names], fontsize=7)
+    ax.set(xlabel="ms", title=f"projection step at {setup.n_fluid} fluid particles (whole step: "
+                              f"{rows['dense']['whole step']:.0f} ms dense, {rows['sparse']['whole step']:.0f} ms sparse)")
+    ax.title.set_fontsize(8)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(args.out / "bench_profile.png", dpi=110)
+    return report
+
+
 # ----------------------------------------------------------------------------------------------- peers
 SPLISHSPLASH_SCENE = {
     "Configuration": {"pause": False, "stopAt": 1.0, "sim2D": True, "particleRadius": 0.01, "simulationMethod": 4,
@@ -685,7 +791,7 @@ def _pyplot():
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("what", choices=("chart", "stability", "throughput", "peers", "all"))
+    ap.add_argument("what", choices=("chart", "stability", "throughput", "profile", "peers", "all"))
     ap.add_argument("--methods", nargs="+", default=["wcsph", "isph"], choices=("wcsph", "isph"))
     ap.add_argument("--dtype", default="float32", choices=("float32", "float64"))
     ap.add_argument("--small", action="store_true", help="tiny sizes (the test suite)")
@@ -694,9 +800,10 @@ def main(argv=None):
     ap.add_argument("--out", type=Path, default=RESULTS)
     args = ap.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
-    todo = ("chart", "stability", "throughput", "peers") if args.what == "all" else (args.what,)
+    todo = ("chart", "stability", "throughput", "profile", "peers") if args.what == "all" else (args.what,)
     for what in todo:
-        report = {"chart": chart, "stability": stability, "throughput": throughput, "peers": peers}[what](args)
+        report = {"chart": chart, "stability": stability, "throughput": throughput, "profile": profile,
+                  "peers": peers}[what](args)
         path = args.out / f"bench_{what}.json"
         path.write_text(json.dumps(report, indent=1))
         print(f"wrote {path} and .png", flush=True)
