@@ -1,0 +1,62 @@
+"""The benchmark suite's own arithmetic (examples/benchmarks.py): errors, the Pareto front and the failure
+classes. The benchmarks themselves are not tests (timings belong in their JSON); `--small` runs them."""
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+
+
+@pytest.fixture(scope="module")
+def bench():
+    spec = importlib.util.spec_from_file_location("benchmarks", EXAMPLES / "benchmarks.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_pareto_front_keeps_only_undominated_points(bench):
+    points = [(1.0, 0.5), (2.0, 0.1), (3.0, 0.2), (0.5, 0.9), (2.0, 0.1)]
+    front = bench.pareto(points)
+    assert [points[i] for i in front] == [(0.5, 0.9), (1.0, 0.5), (2.0, 0.1), (2.0, 0.1)]
+    assert 2 not in front  # (3, 0.2) is dominated by (2, 0.1)
+
+
+def test_dam_error_is_the_largest_relative_deviation(bench):
+    ref = {"failure": None, "frames": [{"time": t, "front": 1.0 + t} for t in (0.0, 0.1, 0.2, 0.3)]}
+    run = {"failure": None, "frames": [{"time": t, "front": (1.0 + t) * (1.0 + 0.1 * t)} for t in (0.0, 0.15, 0.3)]}
+    err = bench.dam_error(run, ref, "front")
+    assert err == pytest.approx(0.03 * 1.3 / 1.3, rel=0.05)  # at t = 0.3: 3 %
+    assert bench.dam_error(dict(run, failure={"reason": "x"}), ref, "front") is None
+
+
+def test_tgv_error_needs_the_frame_and_no_failure(bench):
+    run = {"failure": None, "frames": [{"time": 0.5, "max_speed_error": -0.2, "l2_error": 0.3},
+                                       {"time": 1.0, "max_speed_error": -0.1, "l2_error": 0.2}]}
+    assert bench.tgv_error_at(run, 1.0) == (0.1, 0.2)
+    assert bench.tgv_error_at(run, 2.0) is None
+    assert bench.tgv_error_at(dict(run, failure={"reason": "x"}), 1.0) is None
+
+
+@pytest.mark.parametrize("reason,kind", [
+    (None, "stable"), ("non-finite position or velocity", "NaN"), ("particle left the domain", "left domain"),
+    ("fluid particle crossed a wall", "through wall"), ("pressure solve did not converge (relative residual 1)", "CG"),
+    ("density error beyond its tolerance (max rho/rho0 - 1 = 0.2 > 0.05)", "density"),
+    ("energy grew beyond its tolerance (E = 2 > E0 = 1 + 0.05 |E0|)", "energy")])
+def test_failure_kinds_cover_every_driver_fault(bench, reason, kind):
+    from vsph_jax.diagnostics import FAULTS
+
+    assert bench._failure_kind(reason) == kind
+    assert all(bench._failure_kind(f) != "other" for f in FAULTS)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("what", ["chart", "stability"])
+def test_small_benchmark_writes_its_figures(bench, tmp_path, what):
+    import json
+
+    assert bench.main([what, "--small", "--methods", "wcsph", "--out", str(tmp_path)]) == 0
+    report = json.loads((tmp_path / f"bench_{what}.json").read_text())
+    assert report["runs"] and all(r["method"] == "wcsph" for r in report["runs"])
+    assert (tmp_path / f"bench_{what}.png").stat().st_size > 1000
