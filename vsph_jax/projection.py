@@ -351,7 +351,7 @@ def explicit_force(x, v, p, system, pairs, ps):
 
 def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None, constraint: str = "velocity",
                     newton_iterations: int = 3, free_surface_threshold: float = 0.95, theta: float = 1.0,
-                    stabilization: float = 0.05):
+                    stabilization: float = 0.05, wall_contact: str = "bilateral"):
     """Build the projection step.
 
     Args:
@@ -409,6 +409,10 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
     """
     if constraint not in ("velocity", "position"):
         raise ValueError(f"constraint={constraint!r}; allowed: 'velocity', 'position'")
+    if wall_contact not in ("bilateral", "unilateral"):
+        raise ValueError(f"wall_contact={wall_contact!r}; allowed: 'bilateral', 'unilateral'")
+    if wall_contact == "unilateral" and constraint != "velocity":
+        raise ValueError("wall_contact='unilateral' needs constraint='velocity'")
     if not 0.0 <= theta <= 1.0:
         raise ValueError(f"theta={theta!r}; expected a number in [0, 1]")
     if not 0.0 < free_surface_threshold < 1.0:
@@ -459,30 +463,45 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
         force = explicit_force(x, v, p_old, system, pairs, ps)
         v_tilde = jnp.where(fluid, v + dt * force / particles.mass[:, None], v)
 
-        diagonal = ps.jacobi_diagonal()
-        # P^{n+1/2} = 0 on unknowns without a constraint (free surface): a Dirichlet value
-        known = jnp.where(ps.unknown & ~ps.constrained, -p_old, 0.0)
-        # no Dirichlet value anywhere (periodic box, closed cavity): the pressure's constant is free
-        no_dirichlet = ~jnp.any(ps.unknown & ~ps.constrained)
-
         scale = rhs_scale(ps, system, jnp.linalg.norm(v_tilde, axis=-1) + jnp.linalg.norm(v, axis=-1))
 
-        n_constrained = jnp.maximum(jnp.sum(ps.constrained), 1)
+        def solver_for(ps):
+            diagonal = ps.jacobi_diagonal()
+            # P^{n+1/2} = 0 on unknowns without a constraint (free surface): a Dirichlet value
+            known = jnp.where(ps.unknown & ~ps.constrained, -p_old, 0.0)
+            # no Dirichlet value anywhere (periodic box, closed cavity): the pressure's constant is free
+            no_dirichlet = ~jnp.any(ps.unknown & ~ps.constrained)
+            n_constrained = jnp.maximum(jnp.sum(ps.constrained), 1)
 
-        def solve(rhs):
-            # No Dirichlet value (periodic box, closed channel): a uniform pressure exerts no force, so
-            # A is (nearly) singular along the constant and the system is consistent only for a rhs
-            # orthogonal to it (the rhs's mean is the rate of the total SPH volume, round-off and
-            # O(h^2) here). Without this CG stalled in a closed Poiseuille channel (residual 1e-5 after
-            # 2,000 iterations, step 108).
-            mean = jnp.sum(jnp.where(ps.constrained, rhs, 0.0)) / n_constrained
-            rhs = jnp.where(no_dirichlet & ps.constrained, rhs - mean, rhs)
-            return solve_with(ps, slv, diagonal, rhs, scale)
+            def solve(rhs):
+                # No Dirichlet value (periodic box, closed channel): a uniform pressure exerts no force, so
+                # A is (nearly) singular along the constant and the system is consistent only for a rhs
+                # orthogonal to it (the rhs's mean is the rate of the total SPH volume, round-off and
+                # O(h^2) here). Without this CG stalled in a closed Poiseuille channel (residual 1e-5 after
+                # 2,000 iterations, step 108).
+                mean = jnp.sum(jnp.where(ps.constrained, rhs, 0.0)) / n_constrained
+                rhs = jnp.where(no_dirichlet & ps.constrained, rhs - mean, rhs)
+                return solve_with(ps, slv, diagonal, rhs, scale)
 
-        if constraint == "velocity":
+            return known, no_dirichlet, solve
+
+        def velocity_increment(ps):
+            known, no_dirichlet, solve = solver_for(ps)
             rhs = ps.restrict(ps.weight * ps.density_rate(v_tilde + theta * v)) - ps.apply_from(known)
             y, info = solve(rhs)
-            dp = y + known
+            return y + known, info, no_dirichlet
+
+        known, no_dirichlet, solve = solver_for(ps)
+        if constraint == "velocity":
+            dp, info, no_dirichlet = velocity_increment(ps)
+            if wall_contact == "unilateral":
+                # a wall may push but not pull: wall unknowns whose P^{n+1/2} came out negative lose
+                # their constraint (P = 0 there, the fluid may leave the wall) and the system is solved
+                # again; the mask is discrete, so gradients treat it as a constant
+                release = ps.constrained & ~particles.fluid & (p_old + dp < 0)
+                ps_released = eqx.tree_at(lambda s: s.constrained, ps, ps.constrained & ~release)
+                dp, info, no_dirichlet = jax.lax.cond(jnp.any(release), lambda: velocity_increment(ps_released),
+                                                      lambda: (dp, info, no_dirichlet))
         else:
             rho0 = system.model.rest_density
             j_n = rho0 / ps.rho

@@ -42,6 +42,7 @@ __all__ = ["Scene", "Setup", "SceneError", "PRESETS", "preset", "build", "build_
 KERNELS = {"cubic_spline": CubicSpline, "wendland_c2": WendlandC2}
 EOS = ("tait", "quadratic")
 WALLS = ("none", "box", "open_top")
+WALL_CONTACT = ("auto", "bilateral", "unilateral")
 VELOCITY_FIELDS = ("zero", "taylor_green")
 H_FACTOR_RANGE = (1.0, 2.0)  # h/dx allowed for both kernels (support 2h)
 
@@ -81,6 +82,7 @@ class Scene:
     dt: float | None = None
     frame_interval: float | None = None
     headroom: float = 0.0
+    wall_contact: str = "auto"
 
     def __post_init__(self):
         _validate(self)
@@ -88,6 +90,16 @@ class Scene:
     @property
     def h(self) -> float:
         return self.h_factor * self.dx
+
+    @property
+    def contact(self) -> str:
+        """The projection's wall contact: ``wall_contact``, with ``"auto"`` resolved to
+        ``"unilateral"`` (walls push, never pull: fluid may leave them) in an open tank, whose free
+        surface fixes the pressure's level, and ``"bilateral"`` in a closed or periodic box, where
+        a wall pressure below the (free) mean is legitimate."""
+        if self.wall_contact != "auto":
+            return self.wall_contact
+        return "unilateral" if self.walls == "open_top" else "bilateral"
 
 
 def _fail(scene_name, field_name, value, allowed):
@@ -104,7 +116,7 @@ def _validate(s: Scene):
         _fail(n, "name", s.name, "expected a non-empty string")
     if isinstance(s.dim, bool) or not isinstance(s.dim, int) or s.dim not in (2, 3):
         _fail(n, "dim", s.dim, "allowed: 2 or 3 (an integer)")
-    for fname in ("walls", "kernel", "equation_of_state", "initial_velocity", "description"):
+    for fname in ("walls", "kernel", "equation_of_state", "initial_velocity", "description", "wall_contact"):
         if not isinstance(getattr(s, fname), str):
             _fail(n, fname, getattr(s, fname), "expected a string")
     for fname in ("no_slip", "allow_tension", "hydrostatic_start", "compressible_projection"):
@@ -144,6 +156,8 @@ def _validate(s: Scene):
         _fail(n, "equation_of_state", s.equation_of_state, f"allowed: {EOS}")
     if s.walls not in WALLS:
         _fail(n, "walls", s.walls, f"allowed: {WALLS}")
+    if s.wall_contact not in WALL_CONTACT:
+        _fail(n, "wall_contact", s.wall_contact, f"allowed: {WALL_CONTACT}")
     if s.initial_velocity not in VELOCITY_FIELDS:
         _fail(n, "initial_velocity", s.initial_velocity, f"allowed: {VELOCITY_FIELDS}")
     for fname in ("gravity", "lid_velocity"):
