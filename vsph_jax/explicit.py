@@ -35,6 +35,10 @@ Energy. The integrator is symplectic for R = 0; its energy
 :math:`\bar{\mathbf{v}}_n = (\mathbf{v}^{n-1/2} + \mathbf{v}^{n+1/2})/2` oscillates with a
 bounded amplitude, O(dt^2), and does not drift.
 
+Shifting. With ``system.model.shifting`` set (:mod:`vsph_jax.shifting`), each step first moves
+the particles by the Fickian shift and corrects their velocities, then takes the variational step
+from there; the step is then no longer exactly symplectic (off by default).
+
 References:
     Kulasegaram & Bonet, eqs. (5)-(11); Marsden & West, Discrete mechanics and
     variational integrators (2001).
@@ -46,7 +50,7 @@ import jax
 import jax.numpy as jnp
 
 from .diagnostics import StepStats, step_stats
-from .lagrangian import System, kinetic_energy, lagrangian, pressure, rayleigh_dissipation
+from .lagrangian import System, density, kinetic_energy, lagrangian, pressure, rayleigh_dissipation
 from .neighbors import NeighborList, NeighborSearch, did_overflow, pairs_of
 from .particles import State
 
@@ -74,6 +78,13 @@ def central_difference(neighbor: NeighborSearch):
         nbrs = neighbor.update(state.position, nbrs)
         pairs = pairs_of(nbrs)
         x, v = state.position, state.velocity
+        overflow = did_overflow(nbrs)
+        shifting = system.model.shifting
+        if shifting is not None:  # opt-in, non-variational: see vsph_jax.shifting
+            x, v = shifting(x, v, density(x, system, pairs), system, pairs)
+            nbrs = neighbor.update(x, nbrs)
+            pairs = pairs_of(nbrs)
+            overflow = overflow | did_overflow(nbrs)
 
         (lag, rho), dl_dx = jax.value_and_grad(lagrangian, argnums=0, has_aux=True)(x, v, system, pairs)
         force = dl_dx
@@ -90,7 +101,7 @@ def central_difference(neighbor: NeighborSearch):
         p = pressure(rho, system)
         new_state = State(position=x_new, velocity=v_new, pressure=p,
                           time=state.time + dt, step=state.step + 1, pressure_half=state.pressure_half)
-        stats = step_stats(new_state, rho, system, energy=energy, overflow=did_overflow(nbrs))
+        stats = step_stats(new_state, rho, system, energy=energy, overflow=overflow)
         return new_state, nbrs, stats
 
     return init_fn, step_fn

@@ -271,7 +271,9 @@ class Model(eqx.Module):
     """Physical model: kernel, smoothing length, rest density and the physics terms.
 
     ``volumetric=None`` means incompressible (the projection method supplies the
-    pressure); ``gravity=None`` means no body force.
+    pressure); ``gravity=None`` means no body force. ``shifting`` (a
+    :class:`vsph_jax.shifting.ParticleShifting`, explicit scheme only) is a numerical
+    regularisation outside the Lagrangian; ``None`` (the default) keeps the step variational.
     """
 
     kernel: Kernel
@@ -280,6 +282,7 @@ class Model(eqx.Module):
     volumetric: VolumetricEnergy | None = None
     gravity: jax.Array | None = None
     dissipation: tuple = ()
+    shifting: eqx.Module | None = None
 
     def sound_speed(self) -> jax.Array:
         if self.volumetric is None:

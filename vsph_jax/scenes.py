@@ -35,6 +35,7 @@ from .kernels import CubicSpline, Kernel, WendlandC2
 from .lagrangian import ArtificialViscosity, Model, MorrisViscosity, QuadraticEnergy, System, TaitEnergy
 from .neighbors import make_space
 from .particles import FLUID, WALL, Particles, State
+from .shifting import ParticleShifting
 
 __all__ = ["Scene", "Setup", "SceneError", "PRESETS", "preset", "build", "build_from_particles", "load_toml", "apply_overrides",
            "scene_to_dict", "scene_from_dict"]
@@ -81,6 +82,8 @@ class Scene:
     dt: float | None = None
     frame_interval: float | None = None
     headroom: float = 0.0
+    shifting: float = 0.0
+    perturbation: float = 0.0
 
     def __post_init__(self):
         _validate(self)
@@ -126,7 +129,9 @@ def _validate(s: Scene):
         v = getattr(s, fname)
         if not _finite_number(v) or not v > 0:
             _fail(n, fname, v, "expected a finite number > 0")
-    for fname in ("viscosity", "artificial_viscosity", "headroom"):
+    if not _finite_number(s.perturbation) or not 0 <= s.perturbation < 0.5:
+        _fail(n, "perturbation", s.perturbation, "expected a number in [0, 0.5) (a fraction of dx)")
+    for fname in ("viscosity", "artificial_viscosity", "headroom", "shifting"):
         v = getattr(s, fname)
         if not _finite_number(v) or v < 0:
             _fail(n, fname, v, "expected a finite number >= 0")
@@ -441,6 +446,20 @@ def fluid_lattice(scene: Scene) -> np.ndarray:
     return pos[np.sort(first)]
 
 
+def perturb(scene: Scene, position: np.ndarray, seed: int = 0) -> np.ndarray:
+    """Lattice positions moved by uniform noise in [-perturbation, perturbation] dx per axis.
+
+    Breaks the symmetry of a lattice aligned with the flow's symmetry lines (the Taylor-Green
+    vortex: see :mod:`vsph_jax.shifting`); periodic axes are wrapped. A fixed seed keeps runs
+    reproducible.
+    """
+    rng = np.random.default_rng(seed)
+    out = position + scene.perturbation * scene.dx * rng.uniform(-1.0, 1.0, position.shape)
+    lower, upper = np.asarray(scene.lower), np.asarray(scene.upper)
+    wrapped = lower + np.mod(out - lower, upper - lower)
+    return np.where(np.asarray(scene.periodic), wrapped, out)
+
+
 def _wall_particles(scene: Scene, kernel: Kernel):
     if scene.walls == "none":
         return np.zeros((0, scene.dim)), np.zeros((0, scene.dim))
@@ -525,6 +544,8 @@ def build(scene: Scene, dtype=jnp.float32, method: str = "wcsph") -> Setup:
     fluid = fluid_lattice(scene)
     if fluid.shape[0] == 0:
         _fail(scene.name, "fluid_blocks", scene.fluid_blocks, "the scene has no fluid particles")
+    if scene.perturbation > 0:
+        fluid = perturb(scene, fluid)
     wall_pos, wall_vel = _wall_particles(scene, kernel)
     return build_from_particles(scene, fluid, _velocity_field(scene, fluid), wall_pos, wall_vel, dtype=dtype,
                                 method=method)
@@ -626,8 +647,13 @@ def build_from_particles(scene: Scene, fluid_position, fluid_velocity, wall_posi
         dissipation.append(ArtificialViscosity(alpha=jnp.asarray(scene.artificial_viscosity, dtype),
                                                sound_speed=jnp.asarray(c, dtype)))
     gravity = None if scene.gravity is None else jnp.asarray(scene.gravity, dtype)
+    shifting = None
+    if scene.shifting > 0:
+        if method != "wcsph":
+            _fail(scene.name, "shifting", scene.shifting, "particle shifting is implemented for method='wcsph' only")
+        shifting = ParticleShifting(coefficient=jnp.asarray(scene.shifting, dtype))
     model = Model(kernel=kernel, h=jnp.asarray(h, dtype), rest_density=jnp.asarray(scene.rest_density, dtype),
-                  volumetric=volumetric, gravity=gravity, dissipation=tuple(dissipation))
+                  volumetric=volumetric, gravity=gravity, dissipation=tuple(dissipation), shifting=shifting)
     representative = np.concatenate([np.arange(n_f), n_f + rep_w]).astype(np.int32)
     particles = Particles(mass=jnp.full((n_f + n_w,), mass, dtype), kind=jnp.asarray(kind),
                           density_offset=jnp.asarray(offset, dtype), representative=jnp.asarray(representative))
