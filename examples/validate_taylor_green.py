@@ -23,14 +23,15 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 
 
-def run(method, n, t_end, dtype):
+def run(method, n, t_end, dtype, overrides=()):
     import jax.numpy as jnp
 
     from vsph_jax import scenes
     from vsph_jax.driver import SimulationError, simulate
 
     scene = scenes.apply_overrides(scenes.preset("taylor_green"), {"dx": str(1.0 / n), "t_end": str(t_end),
-                                                                  "frame_interval": str(min(0.1, t_end))})
+                                                                  "frame_interval": str(min(0.1, t_end)),
+                                                                  **dict(overrides)})
     setup = scenes.build(scene, dtype=getattr(jnp, dtype), method=method)
     re = scene.reference_speed * 1.0 / scene.viscosity
     rows = []
@@ -64,23 +65,31 @@ def main(argv=None):
     ap.add_argument("--t-end", type=float, default=2.0)
     ap.add_argument("--dtype", default="float32", choices=("float32", "float64"))
     ap.add_argument("--small", action="store_true")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="scene override, e.g. --set shifting=0.1 --set perturbation=0.001 (wcsph only)")
     ap.add_argument("--out", type=Path, default=HERE / "results")
     args = ap.parse_args(argv)
     if args.small:
         args.n, args.t_end = [20], 0.2
     if any(n < 4 for n in args.n) or not args.t_end > 0:
         ap.error(f"--n {args.n} --t-end {args.t_end}: expected n >= 4 and a positive end time")
+    overrides = [tuple(kv.split("=", 1)) for kv in args.set]
+    if any(len(kv) != 2 for kv in overrides):
+        ap.error(f"--set {args.set}: expected KEY=VALUE")
+    if "shifting" in dict(overrides) and "isph" in args.methods:
+        ap.error("--set shifting=...: particle shifting is implemented for wcsph only; add --methods wcsph")
     runs = []
     for method in args.methods:
         for n in args.n:
-            r = run(method, n, args.t_end, args.dtype)
+            r = run(method, n, args.t_end, args.dtype, overrides)
             runs.append(r)
             last = r["frames"][-1]
             print(f"{method} {n}x{n}: up to t = {last['time']:.2f} max |speed error| {r['max_abs_speed_error']:.3f}, "
                   f"L2 at the end {last['l2_error']:.3f}, failure {r['failure']}, {r['wall_time_s']:.1f} s", flush=True)
     args.out.mkdir(parents=True, exist_ok=True)
     stem = args.out / "validate_taylor_green"
-    Path(f"{stem}.json").write_text(json.dumps({"dtype": args.dtype, "t_end": args.t_end, "runs": runs}, indent=1))
+    Path(f"{stem}.json").write_text(json.dumps({"dtype": args.dtype, "t_end": args.t_end, "overrides": dict(overrides),
+                                                "runs": runs}, indent=1))
     import matplotlib
 
     matplotlib.use("Agg")
