@@ -55,6 +55,14 @@ RESULTS = HERE / "results"
 REFDATA = HERE / "refdata"
 PEERS_DIR = Path(os.environ.get("VSPH_PEERS_DIR", Path.home() / ".cache" / "vsph_jax" / "peers"))
 ENERGY_TOLERANCE = 0.05
+#: the explicit scheme's Taylor-Green remedy (vsph_jax.shifting): constant-D shifting and a 0.001 dx jitter
+SHIFTING = {"shifting": "0.1", "perturbation": "0.001"}
+
+
+def variants(method: str, case: str):
+    """Scene overrides to run: plain, and for the explicit Taylor-Green vortex also with shifting
+    (the projection refuses shifting: it is implemented for the explicit scheme only)."""
+    return [None, SHIFTING] if (method == "wcsph" and case == "taylor_green") else [None]
 
 
 # ----------------------------------------------------------------------------------------------- runs
@@ -127,7 +135,9 @@ def run_case(case: str, method: str, resolution, factor: float, t_end: float, dt
         failure = {"reason": err.reason, "step": err.step, "time": err.time, "particle": err.particle}
         summary = err.summary
     wall = time.perf_counter() - t0
-    out = {"case": case, "method": method, "resolution": resolution, "dx": dx, "factor": factor,
+    out = {"case": case, "method": method, "label": method + (" + shifting" if scene.shifting > 0 else ""),
+           "shifting": scene.shifting, "perturbation": scene.perturbation, "resolution": resolution, "dx": dx,
+           "factor": factor,
            "dt": factor * base_dt, "dt_default": base_dt, "t_end": t_end, "particles": setup.n_fluid + setup.n_wall,
            "fluid": setup.n_fluid, "wall_time_s": wall, "failure": failure, "frames": frames,
            "max_compression": max((h["max_compression"] for h in history), default=None)}
@@ -199,13 +209,14 @@ def chart(args) -> dict:
         tgv_res, dam_res, factors, t_tgv, t_dam = [20, 30, 50], [10, 20, 30], [0.5, 1.0, 2.0, 4.0], 1.0, 0.6
     runs = []
     for method in args.methods:
-        for n in tgv_res:
-            for f in factors:
-                r = run_case("taylor_green", method, n, f, t_tgv, args.dtype)
-                err = tgv_error_at(r, t_tgv)
-                r["error"] = None if err is None else {"max_speed": err[0], "l2": err[1]}
-                runs.append(r)
-                _say(r, "" if err is None else f"speed err {err[0]:.3g}, L2 {err[1]:.3g}")
+        for over in variants(method, "taylor_green"):
+            for n in tgv_res:
+                for f in factors:
+                    r = run_case("taylor_green", method, n, f, t_tgv, args.dtype, overrides=over)
+                    err = tgv_error_at(r, t_tgv)
+                    r["error"] = None if err is None else {"max_speed": err[0], "l2": err[1]}
+                    runs.append(r)
+                    _say(r, "" if err is None else f"speed err {err[0]:.3g}, L2 {err[1]:.3g}")
         dam = []
         for n in dam_res:
             for f in factors:
@@ -234,7 +245,7 @@ def chart(args) -> dict:
         pts = [(r["run_time_s"], get(r), r) for r in runs
                if r["case"] == case and r["error"] is not None and get(r) is not None and get(r) > 0]
         idx = pareto([(c, e) for c, e, _ in pts])
-        fronts[name] = [{"method": pts[i][2]["method"], "resolution": pts[i][2]["resolution"],
+        fronts[name] = [{"method": pts[i][2]["label"], "resolution": pts[i][2]["resolution"],
                          "factor": pts[i][2]["factor"], "run_time_s": pts[i][0], "error": pts[i][1]} for i in idx]
     report = {"benchmark": "speed against accuracy", "machine": machine(), "dtype": args.dtype,
               "energy_tolerance": ENERGY_TOLERANCE, "t_end": {"taylor_green": t_tgv, "dam_break": t_dam},
@@ -247,11 +258,11 @@ def _plot_chart(report, path, panels):
     plt = _pyplot()
     names = list(panels)
     fig, axes = plt.subplots(1, len(names), figsize=(4.2 * len(names), 4))
-    colors = {"wcsph": "tab:blue", "isph": "tab:red"}
+    colors = {"wcsph": "tab:blue", "wcsph + shifting": "tab:green", "isph": "tab:red"}
     for ax, name in zip(axes, names):
         case, get = panels[name]
-        for method in ("wcsph", "isph"):
-            rows = [r for r in report["runs"] if r["case"] == case and r["method"] == method and r["error"] is not None
+        for method in colors:
+            rows = [r for r in report["runs"] if r["case"] == case and r["label"] == method and r["error"] is not None
                     and get(r) is not None and get(r) > 0]
             if not rows:
                 continue
@@ -280,16 +291,19 @@ def stability(args) -> dict:
     runs = []
     for method in args.methods:
         for case, res, t_end in (("dam_break", dam_res, t_dam), ("taylor_green", tgv_res, t_tgv)):
-            for n in res:
-                for f in factors:
-                    r = run_case(case, method, n, f, t_end, args.dtype)
-                    r["shifting"] = False
-                    runs.append(r)
-                    _say(r)
+            for over in variants(method, case):
+                for n in res:
+                    for f in factors:
+                        if case == "taylor_green" and f < 1 and not args.small:
+                            continue  # the long runs: factors >= 1 only (time)
+                        r = run_case(case, method, n, f, t_end, args.dtype, overrides=over)
+                        err = tgv_error_at(r, t_end) if case == "taylor_green" else None
+                        r["error_at_end"] = None if err is None else {"max_speed": err[0], "l2": err[1]}
+                        runs.append(r)
+                        _say(r)
     report = {"benchmark": "stability map", "machine": machine(), "dtype": args.dtype,
               "energy_tolerance": ENERGY_TOLERANCE, "t_end": {"dam_break": t_dam, "taylor_green": t_tgv},
-              "particle_shifting": "not available: no working shifting option exists yet (issue 3); every run is "
-                                   "without shifting",
+              "particle_shifting": {"wcsph": SHIFTING, "isph": "not available (the projection refuses shifting)"},
               "runs": [_strip(r, keep_frames=False) for r in runs]}
     _plot_stability(report, args.out / "bench_stability.png", args.methods, factors)
     return report
@@ -305,26 +319,35 @@ def _failure_kind(reason: str | None) -> str:
 
 def _plot_stability(report, path, methods, factors):
     plt = _pyplot()
-    cases = ("dam_break", "taylor_green")
-    fig, axes = plt.subplots(len(methods), 2, figsize=(11, 3.2 * len(methods)), squeeze=False)
-    for i, method in enumerate(methods):
-        for j, case in enumerate(cases):
-            ax = axes[i][j]
-            rows = [r for r in report["runs"] if r["method"] == method and r["case"] == case]
-            res = sorted({r["resolution"] for r in rows})
-            for r in rows:
-                x, y = factors.index(r["factor"]), res.index(r["resolution"])
-                kind = _failure_kind(None if r["failure"] is None else r["failure"]["reason"])
-                ok = kind == "stable"
-                ax.add_patch(plt.Rectangle((x - 0.5, y - 0.5), 1, 1, color="#9c9" if ok else "#e99"))
-                text = "stable" if ok else f"{kind}\nt={r['failure']['time']:.3g}"
-                ax.text(x, y, text, ha="center", va="center", fontsize=7)
-            ax.set_xlim(-0.5, len(factors) - 0.5)
-            ax.set_ylim(-0.5, len(res) - 0.5)
-            ax.set_xticks(range(len(factors)), [f"{f:g}" for f in factors])
-            ax.set_yticks(range(len(res)), [str(n) for n in res])
-            ax.set(xlabel="time-step factor (x default dt)", ylabel="particles per unit length",
-                   title=f"{method}, {case}, to t = {report['t_end'][case]:g} s")
+    panels = [(m, c) for m in methods for c in ("dam_break", "taylor_green")]
+    if "wcsph" in methods:
+        panels.insert(panels.index(("wcsph", "taylor_green")) + 1, ("wcsph + shifting", "taylor_green"))
+    cols = 3 if len(panels) > 4 else 2
+    rows_n = -(-len(panels) // cols)
+    fig, axes = plt.subplots(rows_n, cols, figsize=(5.5 * cols, 3.2 * rows_n), squeeze=False)
+    for ax in axes.flat[len(panels):]:
+        ax.axis("off")
+    for ax, (method, case) in zip(axes.flat, panels):
+        rows = [r for r in report["runs"] if r["label"] == method and r["case"] == case]
+        if not rows:
+            ax.axis("off")
+            continue
+        res = sorted({r["resolution"] for r in rows})
+        for r in rows:
+            x, y = factors.index(r["factor"]), res.index(r["resolution"])
+            kind = _failure_kind(None if r["failure"] is None else r["failure"]["reason"])
+            ok = kind == "stable"
+            ax.add_patch(plt.Rectangle((x - 0.5, y - 0.5), 1, 1, color="#9c9" if ok else "#e99"))
+            text = "stable" if ok else f"{kind}\nt={r['failure']['time']:.3g}"
+            if ok and r.get("error_at_end"):
+                text += f"\nL2 {r['error_at_end']['l2']:.2f}"
+            ax.text(x, y, text, ha="center", va="center", fontsize=7)
+        ax.set_xlim(-0.5, len(factors) - 0.5)
+        ax.set_ylim(-0.5, len(res) - 0.5)
+        ax.set_xticks(range(len(factors)), [f"{f:g}" for f in factors])
+        ax.set_yticks(range(len(res)), [str(n) for n in res])
+        ax.set(xlabel="time-step factor (x default dt)", ylabel="particles per unit length",
+               title=f"{method}, {case}, to t = {report['t_end'][case]:g} s")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
 
@@ -439,7 +462,12 @@ def throughput(args) -> dict:
             code = (f"import json, sys; sys.path.insert(0, {str(HERE)!r}); import benchmarks as b; "
                     f"print('ROW', json.dumps(b._measure_throughput({method!r}, {res}, {dim}, {steps_here}, "
                     f"{repeats}, {args.dtype!r})))")
-            proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+            try:
+                proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=400)
+            except subprocess.TimeoutExpired:
+                rows.append({"method": method, "dimension": dim, "resolution": res, "error": "timed out after 400 s"})
+                print(json.dumps(rows[-1]), flush=True)
+                continue
             line = [x for x in proc.stdout.splitlines() if x.startswith("ROW ")]
             if proc.returncode != 0 or not line:
                 row = {"method": method, "dimension": dim, "resolution": res,
@@ -742,11 +770,12 @@ def peers(args) -> dict:
             results["pysph"].append(r)
             print({k: r[k] for k in ("example", "wall_time_s", "returncode")}, flush=True)
         for method in args.methods:
-            r = run_case("taylor_green", method, 50, 1.0, 2.0, args.dtype)
-            e = tgv_error_at(r, 2.0)
-            results["vsph_jax"].append(_strip(r) | {"error_at_2": e, "max_speed_error_max": max(
-                (abs(x["max_speed_error"]) for x in r["frames"]), default=None)})
-            _say(r)
+            for over in variants(method, "taylor_green"):
+                r = run_case("taylor_green", method, 50, 1.0, 2.0, args.dtype, overrides=over)
+                e = tgv_error_at(r, 2.0)
+                results["vsph_jax"].append(_strip(r) | {"error_at_2": e, "max_speed_error_max": max(
+                    (abs(x["max_speed_error"]) for x in r["frames"]), default=None)})
+                _say(r)
     report = {"benchmark": "peers", "machine": machine(), "t_end_dam_break": t_end, "results": results}
     _plot_peers(report, args.out / "bench_peers.png")
     return report
@@ -776,7 +805,7 @@ def _strip(r: dict, keep_frames: bool = True) -> dict:
 
 def _say(r, extra=""):
     status = "ok" if r["failure"] is None else f"FAILED at t = {r['failure']['time']:.3g}: {r['failure']['reason']}"
-    print(f"{r['case']} {r['method']} res {r['resolution']} f {r['factor']:g}: {r.get('steps')} steps, "
+    print(f"{r['case']} {r['label']} res {r['resolution']} f {r['factor']:g}: {r.get('steps')} steps, "
           f"{r.get('run_time_s', float('nan')):.2f} s run, {status} {extra}", flush=True)
 
 

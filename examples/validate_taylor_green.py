@@ -87,7 +87,7 @@ def main(argv=None):
             print(f"{method} {n}x{n}: up to t = {last['time']:.2f} max |speed error| {r['max_abs_speed_error']:.3f}, "
                   f"L2 at the end {last['l2_error']:.3f}, failure {r['failure']}, {r['wall_time_s']:.1f} s", flush=True)
     args.out.mkdir(parents=True, exist_ok=True)
-    stem = args.out / "validate_taylor_green"
+    stem = args.out / ("validate_taylor_green" + ("_shifting" if "shifting" in dict(overrides) else ""))
     Path(f"{stem}.json").write_text(json.dumps({"dtype": args.dtype, "t_end": args.t_end, "overrides": dict(overrides),
                                                 "runs": runs}, indent=1))
     import matplotlib
