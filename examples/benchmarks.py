@@ -142,8 +142,10 @@ def run_case(case: str, method: str, resolution, factor: float, t_end: float, dt
            "fluid": setup.n_fluid, "wall_time_s": wall, "failure": failure, "frames": frames,
            "max_compression": max((h["max_compression"] for h in history), default=None)}
     if summary is not None:
+        # the driver fits a whole number of steps into each frame interval, so dt can come out below
+        # factor x default (and is capped at the frame interval): record the dt that ran
         out.update(steps=summary["steps"] if failure is None else failure["step"], run_time_s=summary["run_time_s"],
-                   compile_time_s=summary["compile_time_s"])
+                   compile_time_s=summary["compile_time_s"], dt=summary["dt"], factor_effective=summary["dt"] / base_dt)
     return out
 
 
@@ -158,7 +160,8 @@ def read_csv(name):
 
 def tgv_error_at(run: dict, t: float):
     """(max-speed error, L2 error) at the frame nearest t, or None if the run did not reach t."""
-    rows = [f for f in run["frames"] if abs(f["time"] - t) < 1e-6 * max(1.0, t)]
+    # frame times accumulate round-off (float32: 1e-5 after 10^3 steps); frames are 0.1 apart
+    rows = [f for f in run["frames"] if abs(f["time"] - t) < 1e-3 * max(1.0, t)]
     if run["failure"] is not None or not rows:
         return None
     return abs(rows[0]["max_speed_error"]), rows[0]["l2_error"]
@@ -203,6 +206,9 @@ def pareto(points):
 
 # ----------------------------------------------------------------------------------------------- chart
 def chart(args) -> dict:
+    if args.from_json:
+        old = json.loads((args.out / "bench_chart.json").read_text())
+        return finish_chart(old["runs"], args, old["t_end"]["taylor_green"], old["t_end"]["dam_break"])
     if args.small:
         tgv_res, dam_res, factors, t_tgv, t_dam = [10, 14], [8, 10], [1.0, 2.0], 0.1, 0.1
     else:
@@ -235,6 +241,15 @@ def chart(args) -> dict:
                 "reference": {"resolution": ref["resolution"], "factor": ref["factor"]}}
             r["front_vs_martin_moyce"] = dam_error_vs_martin_moyce(r)
         runs.extend(dam)
+    return finish_chart(runs, args, t_tgv, t_dam)
+
+
+def finish_chart(runs, args, t_tgv, t_dam) -> dict:
+    """Errors, Pareto fronts and the picture from the runs (``chart --from-json`` redoes only this)."""
+    for r in runs:
+        if r["case"] == "taylor_green":
+            err = tgv_error_at(r, t_tgv)
+            r["error"] = None if err is None else {"max_speed": err[0], "l2": err[1]}
     panels = {"taylor_green_l2": ("taylor_green", lambda r: r["error"]["l2"]),
               "taylor_green_max_speed": ("taylor_green", lambda r: r["error"]["max_speed"]),
               "dam_break_front": ("dam_break", lambda r: r["error"]["front"]),
@@ -296,16 +311,25 @@ def stability(args) -> dict:
                     for f in factors:
                         if case == "taylor_green" and f < 1 and not args.small:
                             continue  # the long runs: factors >= 1 only (time)
-                        r = run_case(case, method, n, f, t_end, args.dtype, overrides=over)
+                        # frames every 0.1 s in the dam break: dt is capped at the frame interval
+                        frames = {"frame_interval": "0.1"} if case == "dam_break" and not args.small else {}
+                        r = run_case(case, method, n, f, t_end, args.dtype, overrides=(over or {}) | frames)
                         err = tgv_error_at(r, t_end) if case == "taylor_green" else None
                         r["error_at_end"] = None if err is None else {"max_speed": err[0], "l2": err[1]}
                         runs.append(r)
                         _say(r)
+    methods = list(args.methods)
+    if args.merge and (args.out / "bench_stability.json").exists():
+        # keep the other methods' runs from the previous report (rerun one method only)
+        old = json.loads((args.out / "bench_stability.json").read_text())["runs"]
+        kept = [r for r in old if r["method"] not in args.methods]
+        methods = [m for m in ("wcsph", "isph") if m in args.methods or any(r["method"] == m for r in kept)]
+        runs = kept + [_strip(r, keep_frames=False) for r in runs]
     report = {"benchmark": "stability map", "machine": machine(), "dtype": args.dtype,
               "energy_tolerance": ENERGY_TOLERANCE, "t_end": {"dam_break": t_dam, "taylor_green": t_tgv},
               "particle_shifting": {"wcsph": SHIFTING, "isph": "not available (the projection refuses shifting)"},
               "runs": [_strip(r, keep_frames=False) for r in runs]}
-    _plot_stability(report, args.out / "bench_stability.png", args.methods, factors)
+    _plot_stability(report, args.out / "bench_stability.png", methods, factors)
     return report
 
 
@@ -398,7 +422,12 @@ def _measure_throughput(method: str, n: int, dim: int, steps: int, repeats: int,
         times.append(time.perf_counter() - t0)
         if bool(jnp.any(stats.overflow)):
             raise RuntimeError(f"neighbour list overflowed at N = {setup.n_fluid + setup.n_wall}")
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    # VmHWM: this process's peak resident set (ru_maxrss would carry the parent's peak across exec)
+    status = Path("/proc/self/status")
+    hwm = [ln for ln in status.read_text().splitlines() if ln.startswith("VmHWM:")] if status.exists() else []
+    peak = float(hwm[0].split()[1]) / 1024 if hwm else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    mem = compiled.memory_analysis()
+    xla_mb = None if mem is None else (mem.temp_size_in_bytes + mem.argument_size_in_bytes) / 2**20
     cg = None
     if method == "isph":
         # a separate pass with the operator counting its applications (host callback: not timed)
@@ -427,7 +456,9 @@ def _measure_throughput(method: str, n: int, dim: int, steps: int, repeats: int,
             "steps_per_sample": steps, "samples": repeats, "step_ms_median": 1e3 * step_s,
             "particle_steps_per_s": n_total / step_s, "us_per_particle_step": 1e6 * step_s / n_total,
             "cg_iterations_per_step": cg, "compile_s": compile_s, "neighbor_allocate_s": allocate_s,
-            "peak_rss_mb": peak, "neighbor_capacity": int(np.shape(nbrs.idx)[-1])}
+            "peak_rss_mb": peak, "xla_arguments_and_temporaries_mb": xla_mb,
+            "bytes_per_particle_xla": None if xla_mb is None else xla_mb * 2**20 / n_total,
+            "neighbor_capacity": int(np.shape(nbrs.idx)[-1])}
 
 
 def _first_step_time() -> dict:
@@ -826,6 +857,10 @@ def main(argv=None):
     ap.add_argument("--small", action="store_true", help="tiny sizes (the test suite)")
     ap.add_argument("--install", action="store_true", help="peers: install each peer into its own venv first")
     ap.add_argument("--work", default="/tmp/vsph_peers_work", help="peers: scratch folder for their outputs")
+    ap.add_argument("--merge", action="store_true", help="stability: keep the other methods' runs of the "
+                                                           "existing OUT/bench_stability.json")
+    ap.add_argument("--from-json", action="store_true", help="chart: recompute errors and the picture from the "
+                                                                 "runs in OUT/bench_chart.json")
     ap.add_argument("--out", type=Path, default=RESULTS)
     args = ap.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
