@@ -32,6 +32,9 @@ def test_dam_break_small_front(tmp_path):
     finest = report["runs"][-1]
     if finest["front_vs_martin_moyce"] is not None:  # ../shared/refdata present
         assert finest["front_vs_martin_moyce"]["max_abs"] < 0.2  # coarse (dx = a/10) and short (T <= 1.3)
+        # the column falls with unilateral walls (measured 2.9 %); bilateral ones hold it up (measured 9.4 % here,
+        # 81 % by tau = 2.2)
+        assert finest["height_vs_martin_moyce"]["max_abs"] < 0.06
     assert report["runs"][0]["front_vs_finest_max_abs_rel"] < 0.2
     assert finest["Z"][-1] > finest["Z"][0] + 0.2  # the front moved
 
