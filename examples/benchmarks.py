@@ -52,7 +52,6 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results"
-REFDATA = HERE / "refdata"
 PEERS_DIR = Path(os.environ.get("VSPH_PEERS_DIR", Path.home() / ".cache" / "vsph_jax" / "peers"))
 ENERGY_TOLERANCE = 0.05
 #: the explicit scheme's Taylor-Green remedy (vsph_jax.shifting): constant-D shifting and a 0.001 dx jitter
@@ -151,11 +150,12 @@ def run_case(case: str, method: str, resolution, factor: float, t_end: float, dt
 
 # ----------------------------------------------------------------------------------------------- errors
 def read_csv(name):
-    path = REFDATA / name
-    if not path.exists():
-        return None
-    rows = [line for line in path.read_text().splitlines() if line and not line.startswith("#")]
-    return np.array([[float(v) for v in r.split(",")] for r in rows[1:]])
+    """The reference-data reader of validate_dam_break.py (one copy)."""
+    if str(HERE) not in sys.path:
+        sys.path.insert(0, str(HERE))
+    from validate_dam_break import read_csv as read
+
+    return read(name)
 
 
 def tgv_error_at(run: dict, t: float):
