@@ -740,6 +740,12 @@ def _pysph(example: str, extra: list, workdir: Path) -> dict | None:
             "out": str(workdir / "out"), "stderr_tail": proc.stderr[-500:] if proc.returncode else ""}
 
 
+def _pysph_json(code: str) -> dict:
+    """Run ``code`` in PySPH's venv; its printed JSON, or the error's tail."""
+    proc = subprocess.run([str(PEERS_DIR / "pysph" / "bin" / "python"), "-c", code], capture_output=True, text=True)
+    return json.loads(proc.stdout) if proc.returncode == 0 else {"error": proc.stderr[-500:]}
+
+
 def _pysph_dam_front(out: str) -> dict:
     code = ("import json, sys\n"
             "from pysph.solver.utils import get_files, load\n"
@@ -752,8 +758,7 @@ def _pysph_dam_front(out: str) -> dict:
             "walls = [k for k in load(files[0])['arrays'] if k != 'fluid']\n"
             "n_w = sum(load(files[0])['arrays'][k].get_number_of_particles() for k in walls)\n"
             "print(json.dumps({'rows': rows, 'wall_particles': n_w}))\n")
-    proc = subprocess.run([str(PEERS_DIR / "pysph" / "bin" / "python"), "-c", code], capture_output=True, text=True)
-    return json.loads(proc.stdout) if proc.returncode == 0 else {"error": proc.stderr[-500:]}
+    return _pysph_json(code)
 
 
 def _pysph_tgv_errors(out: str) -> dict:
@@ -764,8 +769,7 @@ def _pysph_tgv_errors(out: str) -> dict:
             "err = np.abs(decay / ex - 1)\n"
             "print(json.dumps({'t': t.tolist(), 'max_speed_error': err.tolist(), 'keys': list(d.keys()),\n"
             "                  'l1': d['l1'].tolist() if 'l1' in d else None}))\n")
-    proc = subprocess.run([str(PEERS_DIR / "pysph" / "bin" / "python"), "-c", code], capture_output=True, text=True)
-    return json.loads(proc.stdout) if proc.returncode == 0 else {"error": proc.stderr[-500:]}
+    return _pysph_json(code)
 
 
 def peers(args) -> dict:

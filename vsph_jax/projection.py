@@ -491,7 +491,6 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
             y, info = solve(rhs)
             return y + known, info, no_dirichlet
 
-        known, no_dirichlet, solve = solver_for(ps)
         if constraint == "velocity":
             dp, info, no_dirichlet = velocity_increment(ps)
             if wall_contact == "unilateral":
@@ -503,6 +502,7 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
                 dp, info, no_dirichlet = jax.lax.cond(jnp.any(release), lambda: velocity_increment(ps_released),
                                                       lambda: (dp, info, no_dirichlet))
         else:
+            known, no_dirichlet, solve = solver_for(ps)
             rho0 = system.model.rest_density
             j_n = rho0 / ps.rho
             to_rate = particles.mass / (rho0 * dt)
