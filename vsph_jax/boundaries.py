@@ -30,6 +30,7 @@ from __future__ import annotations
 import itertools
 import math
 
+import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
@@ -92,7 +93,8 @@ def wall_density_offset(space: Space, kernel: Kernel, h, rest_density, mass, wal
     m = jnp.full((pos.shape[0],), mass, pos.dtype)
     search = neighbor_search(space, kernel.support * float(h), skin=0.0)
     nbrs = search.allocate(pos)
-    rho = summation_density(pos, m, pairs_of(nbrs), space, kernel, jnp.asarray(h, pos.dtype))
+    # jitted: run op by op this one-off sweep cost ~1.4 s a scene build (its compile is ~0.2 s)
+    rho = eqx.filter_jit(summation_density)(pos, m, pairs_of(nbrs), space, kernel, jnp.asarray(h, pos.dtype))
     return np.asarray(rest_density - rho[: wall_positions.shape[0]])
 
 

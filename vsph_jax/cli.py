@@ -40,7 +40,7 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--dtype", default=None, choices=["float32", "float64"], help="default float32")
     run.add_argument("--frame-interval", type=float, help="time between frames (s)")
     run.add_argument("--neighbor-format", default=None, choices=["dense", "sparse"],
-                     help="jax-md neighbour-list format (default sparse, measured faster for the explicit step)")
+                     help="jax-md neighbour-list format (default: sparse for wcsph, dense for isph, each measured faster)")
     run.add_argument("--no-vtk", action="store_true", help="write .npz frames only")
     run.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     run.add_argument("--checkpoint-every", type=int, default=None, metavar="N",
@@ -147,7 +147,7 @@ def _run(args) -> int:
     options = {"method": args.method, "dtype": args.dtype, "neighbor_format": args.neighbor_format,
                "density_tolerance": args.density_tolerance, "adaptive": args.adaptive,
                "energy_tolerance": args.energy_tolerance}
-    defaults = {"method": "wcsph", "dtype": "float32", "neighbor_format": "sparse", "density_tolerance": None,
+    defaults = {"method": "wcsph", "dtype": "float32", "neighbor_format": None, "density_tolerance": None,
                 "adaptive": False, "energy_tolerance": None}
     checkpoint_every = args.checkpoint_every
     if args.resume is not None:

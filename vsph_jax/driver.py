@@ -187,12 +187,18 @@ def _host_state(state: State) -> dict:
             for f in dataclasses.fields(state)}
 
 
+# Measured (README, "Neighbour formats"): the explicit step is ~1.3x faster with the sparse list (its
+# reverse-mode forces scatter either way); the projection's CG applies the linearised operator ~13
+# times a step and is ~1.6x faster with the dense list (gathers; 62 ms against 100 ms a step at 4,851).
+DEFAULT_FORMAT = {"wcsph": "sparse", "isph": "dense"}
+
+
 def simulate(
     setup: Setup,
     method: str = "wcsph",
     t_end: float | None = None,
     frame_interval: float | None = None,
-    neighbor_format: str = "sparse",
+    neighbor_format: str | None = None,
     nbrs=None,
     on_frame=None,
     progress: bool = False,
@@ -215,7 +221,8 @@ def simulate(
         setup: from :func:`vsph_jax.scenes.build`.
         method: ``"wcsph"`` (explicit, eq. 10) or ``"isph"`` (the projection).
         t_end, frame_interval: override the scene's.
-        neighbor_format: ``"dense"`` or ``"sparse"``.
+        neighbor_format: ``"dense"`` or ``"sparse"``; default :data:`DEFAULT_FORMAT` of the method
+            (sparse for the explicit step, dense for the projection: README, "Neighbour formats").
         nbrs: an already allocated neighbour list (e.g. a deliberately small one); its
             format then overrides ``neighbor_format``.
         on_frame: ``callback(index, frame_dict)`` at t = 0 and every frame interval.
@@ -273,6 +280,8 @@ def simulate(
     system = setup.system if system is None else system
     if nbrs is not None:
         neighbor_format = format_of(nbrs)
+    elif neighbor_format is None:
+        neighbor_format = DEFAULT_FORMAT.get(method, "sparse")
     config = run_config(setup, method, t_end, frame_interval, neighbor_format, max_chunk, float(tolerance), adaptive,
                         max_halvings, custom_system, projection_options)
     if energy_tolerance is not None:
