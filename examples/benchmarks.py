@@ -60,7 +60,8 @@ SHIFTING = {"shifting": "0.1", "perturbation": "0.001"}
 
 def variants(method: str, case: str):
     """Scene overrides to run: plain, and for the explicit Taylor-Green vortex also with shifting
-    (the projection refuses shifting: it is implemented for the explicit scheme only)."""
+    (the stored runs predate shifting in the projection; its Taylor-Green runs are in
+    validate_taylor_green_shifting_isph.json)."""
     return [None, SHIFTING] if (method == "wcsph" and case == "taylor_green") else [None]
 
 

@@ -66,7 +66,7 @@ def main(argv=None):
     ap.add_argument("--dtype", default="float32", choices=("float32", "float64"))
     ap.add_argument("--small", action="store_true")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                    help="scene override, e.g. --set shifting=0.1 --set perturbation=0.001 (wcsph only)")
+                    help="scene override, e.g. --set shifting=0.1 --set perturbation=0.001 --set projection=standard")
     ap.add_argument("--out", type=Path, default=HERE / "results")
     args = ap.parse_args(argv)
     if args.small:
@@ -76,8 +76,6 @@ def main(argv=None):
     overrides = [tuple(kv.split("=", 1)) for kv in args.set]
     if any(len(kv) != 2 for kv in overrides):
         ap.error(f"--set {args.set}: expected KEY=VALUE")
-    if "shifting" in dict(overrides) and "isph" in args.methods:
-        ap.error("--set shifting=...: particle shifting is implemented for wcsph only; add --methods wcsph")
     runs = []
     for method in args.methods:
         for n in args.n:
@@ -87,7 +85,8 @@ def main(argv=None):
             print(f"{method} {n}x{n}: up to t = {last['time']:.2f} max |speed error| {r['max_abs_speed_error']:.3f}, "
                   f"L2 at the end {last['l2_error']:.3f}, failure {r['failure']}, {r['wall_time_s']:.1f} s", flush=True)
     args.out.mkdir(parents=True, exist_ok=True)
-    stem = args.out / ("validate_taylor_green" + ("_shifting" if "shifting" in dict(overrides) else ""))
+    stem = args.out / ("validate_taylor_green" + ("_shifting" if "shifting" in dict(overrides) else "")
+                       + ("_isph" if args.methods == ["isph"] else ""))
     Path(f"{stem}.json").write_text(json.dumps({"dtype": args.dtype, "t_end": args.t_end, "overrides": dict(overrides),
                                                 "runs": runs}, indent=1))
     import matplotlib

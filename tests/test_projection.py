@@ -204,3 +204,58 @@ def test_dam_break_stable_at_ten_times_explicit_dt():
     assert all(b >= a - 1e-6 for a, b in zip(front, front[1:])) and front[-1] > 3.0
     v_free_fall = np.sqrt(2 * 9.81 * 2.0)
     assert result.summary["diagnostics"]["max_speed"] < 1.5 * v_free_fall
+
+
+def test_standard_form_meets_the_density_feedback_constraint():
+    """theta = 0, non-incremental, beta = 1 in a periodic box: D_w G v^{n+1/2} = -beta D_w (rho - rho0)/dt
+    + L dP up to a uniform offset (the removed mean), and the result ignores P^{n-1/2}."""
+    setup = scenes.build(dataclasses.replace(scenes.preset("taylor_green"), dx=1 / 12), dtype=jnp.float64,
+                         method="isph")
+    search = neighbor_search(setup.system.space, setup.cutoff, setup.skin, format="dense")
+    state = perturbed(setup, amplitude=0.1)
+    nbrs = search.allocate(state.position)
+    dt = jnp.asarray(setup.dt)
+    opts = dict(setup.scene.projection_options | scenes.PROJECTION_FORMS["standard"])
+    assert opts["free_surface_threshold"] == 0.0 and opts["density_feedback"] == 1.0
+    _, step = fractional_step(search, solver=ConjugateGradient(tol=1e-11, regularization=0.0), **opts)
+    rng = np.random.default_rng(3)
+    a, nb, stats = step(dataclasses.replace(state, pressure_half=jnp.asarray(rng.normal(size=state.pressure.shape))),
+                        nbrs, setup.system, dt)
+    b, _, _ = step(dataclasses.replace(state, pressure_half=jnp.asarray(1e3 * rng.normal(size=state.pressure.shape))),
+                   nbrs, setup.system, dt)
+    np.testing.assert_allclose(np.asarray(a.velocity), np.asarray(b.velocity), rtol=0, atol=1e-9)
+    ps = pressure_system(state.position, setup.system, pairs_of(nb), dt, 0.0, opts["stabilization"]
+                         if "stabilization" in opts else 0.05)
+    assert bool(ps.constrained.all())
+    err = np.asarray(ps.rho) - 1000.0
+    assert np.abs(err).max() > 1.0  # the perturbed lattice has density errors to remove
+    rate = np.asarray(ps.weight * ps.density_rate(a.velocity))
+    target = -np.asarray(ps.weight) * err / float(dt) + np.asarray(ps.stabilization(a.pressure_half))
+    resid = rate - target
+    assert np.abs(resid - resid.mean()).max() < 1e-7 * np.abs(target).max()
+
+
+def test_standard_form_keeps_the_taylor_green_pressure_bounded():
+    """theta = 0, dt = 0.004, 20 x 20: the incremental form's alternating pressure grows 7-fold within
+    20 steps and keeps growing (see fractional_step); the standard form stays near the physical
+    amplitude rho U^2 / 4 = 250 Pa."""
+    # a 0.001 dx jitter breaks the lattice symmetry that otherwise hides the mode
+    scene = dataclasses.replace(scenes.preset("taylor_green"), dx=1 / 20, projection="standard", perturbation=0.001)
+    setup = scenes.build(scene, method="isph")
+    search = neighbor_search(setup.system.space, setup.cutoff, setup.skin, format="dense")
+    dt = jnp.asarray(0.25 * setup.dt, jnp.float32)
+    peaks, speeds = {}, {}
+    for incremental in (False, True):
+        nbrs = search.allocate(setup.state.position, extra_capacity=8)
+        init, step = fractional_step(search, **(scene.projection_options | {"incremental": incremental}))
+        state, _ = init(setup.state, nbrs, setup.system, dt)
+        step = jax.jit(step)
+        peaks[incremental] = 0.0
+        for _ in range(20):
+            state, nbrs, stats = step(state, nbrs, setup.system, dt)
+            peaks[incremental] = max(peaks[incremental], float(jnp.abs(state.pressure).max()))
+        decay = np.exp(-8 * np.pi**2 * float(state.time) / 100)
+        speeds[incremental] = float(jnp.linalg.norm(state.velocity, axis=-1).max()) / decay
+    assert peaks[False] < 1500.0, peaks
+    assert peaks[True] > 5 * peaks[False], peaks  # measured 7538 against 1065 Pa
+    assert abs(speeds[False] - 1) < 0.05, speeds

@@ -133,6 +133,7 @@ def test_overrides_and_unknown_names():
     ({"dim": 1}, "dim=1"),
     ({"no_slip": "yes"}, "no_slip='yes'.*true or false"),
     ({"walls": 3}, "walls=3"),
+    ({"projection": "implicit"}, "projection='implicit'.*central"),
     ({"periodic": (0, 0)}, "periodic"),
     ({"gravity": (0.0, float("nan"))}, "gravity"),
     ({"fluid_blocks": (((-1.0, 0.0), (1.0, 1.0)),)}, r"fluid_blocks\[0\].*inside the domain"),

@@ -73,7 +73,8 @@ def test_off_by_default_and_zero_coefficient_changes_nothing():
 def test_scene_options_validate():
     with pytest.raises(scenes.SceneError, match="perturbation"):
         dataclasses.replace(scenes.preset("taylor_green"), perturbation=0.6)
-    with pytest.raises(scenes.SceneError, match="shifting"):
-        scenes.build(dataclasses.replace(scenes.preset("taylor_green"), dx=1 / 12, shifting=0.1), method="isph")
-    setup = scenes.build(dataclasses.replace(scenes.preset("taylor_green"), dx=1 / 12, shifting=0.1))
-    assert isinstance(setup.system.model.shifting, ParticleShifting)
+    with pytest.raises(scenes.SceneError, match="shifting=-0.1"):
+        dataclasses.replace(scenes.preset("taylor_green"), shifting=-0.1)
+    for method in ("wcsph", "isph"):  # both steps apply it (vsph_jax.explicit, vsph_jax.projection)
+        setup = scenes.build(dataclasses.replace(scenes.preset("taylor_green"), dx=1 / 12, shifting=0.1), method=method)
+        assert isinstance(setup.system.model.shifting, ParticleShifting)

@@ -294,8 +294,8 @@ def simulate(
 
         check_model(system)  # before any work
     if method == "isph":
-        # the scene's wall contact unless the caller chose one
-        projection_options = {"wall_contact": scene.contact} | (projection_options or {})
+        # the scene's wall contact and projection form unless the caller chose otherwise
+        projection_options = scene.projection_options | (projection_options or {})
     pressure_init, step_fn = make_step(method, search, projection_options)
     plan = plan_steps(t_end, setup.dt, frame_interval, max_chunk)
     dt, chunk, chunks_per_frame, n_frames = plan

@@ -91,8 +91,8 @@ import jax.numpy as jnp
 import jax.scipy.sparse.linalg as jsl
 
 from .diagnostics import step_stats
-from .lagrangian import (System, constraint_density, external_energy, kinetic_energy, pressure_energy_of_density,
-                         rayleigh_dissipation)
+from .lagrangian import (System, constraint_density, density, external_energy, kinetic_energy,
+                         pressure_energy_of_density, rayleigh_dissipation)
 from .neighbors import NeighborList, NeighborSearch, did_overflow, pairs_of
 from .particles import State
 
@@ -351,8 +351,9 @@ def explicit_force(x, v, p, system, pairs, ps):
 
 def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None, constraint: str = "velocity",
                     newton_iterations: int = 3, free_surface_threshold: float = 0.95, theta: float = 1.0,
-                    stabilization: float = 0.05, wall_contact: str = "bilateral"):
-    """Build the projection step.
+                    stabilization: float = 0.05, wall_contact: str = "bilateral", density_feedback: float = 0.0,
+                    incremental: bool = True):
+    r"""Build the projection step.
 
     Args:
         neighbor: neighbour-list factory.
@@ -362,12 +363,19 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
         constraint: ``"velocity"`` (eqs. 36-41, the paper) or ``"position"`` (eq. 20 by
             Newton iterations).
         newton_iterations: for ``"position"``.
-        free_surface_threshold: rho / rho0 below which a particle is free surface.
+        free_surface_threshold: rho / rho0 below which a particle is free surface; 0 for a flow
+            without one (a periodic box), where a rarefied particle must keep its constraint.
         theta: weight of :math:`v^{n-1/2}` in the velocity-level constraint
             :math:`G(v^{n+1/2} + \theta v^{n-1/2}) = 0`; 1 is the paper's central form
             (eqs. 37-38), 0 makes each :math:`v^{n+1/2}` divergence-free (see below).
         stabilization: weight ``gamma`` of a compact pressure Laplacian L added to A (its
             diagonal is ``gamma`` times A's mean diagonal); 0 is the paper's system. See below.
+        wall_contact: ``"bilateral"`` (walls push and pull) or ``"unilateral"`` (a wall unknown
+            whose :math:`P^{n+1/2}` comes out negative is released and the system solved again).
+        density_feedback: ``beta`` of the density-error term (see below); 0 is the paper's.
+        incremental: True is the paper's incremental form (the predictor carries
+            :math:`P^{n-1/2}`, the solve gives :math:`\Delta P`); False drops the pressure from the
+            predictor (Chorin's projection: the solve gives the whole pressure). See below.
 
     Returns:
         ``(init_fn, step_fn)``. ``step_fn(state, nbrs, system, dt) -> (state, nbrs, stats)``.
@@ -406,6 +414,34 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
     ``theta < 1`` damps it by a factor :math:`-\theta` per step; ``theta = 0`` is the standard
     projection :math:`G_n v^{n+1/2} = 0`, first order in the constraint's timing. The
     position-level form (eq. 20) does not need it when it starts from :math:`J^0 = 1`.
+
+    The incremental recursion's own neutral mode. Whatever theta, the pressure that acts in step n
+    is :math:`\bar P^n = P^{n-1/2} + \tfrac12\Delta P`, so :math:`P^{n+1/2} = 2\bar P^n - P^{n-1/2}`:
+    the split carries an alternating part that no constraint sees. In a fixed configuration it is
+    harmless; in the Taylor-Green vortex (periodic, 20 x 20, theta = 0, a 0.001 dx jitter) we measured
+    the pressure growing from 300 Pa to 4.7e4 Pa in 30 steps at dt = 0.004, and to 3.3e4 Pa by step 8
+    at dt = 0.016 (the physical amplitude is 250 Pa), before the velocity blew up. ``incremental=False`` (Chorin) drops
+    :math:`P^{n-1/2}` from the predictor and the Dirichlet values, so the solve returns
+    :math:`\Delta P = 2\bar P^n` with no memory of earlier steps: the same run stays at the physical
+    amplitude. Use it with ``theta = 0`` (with theta = 1 the constraint itself keeps the
+    alternating velocity mode above).
+
+    Density feedback. The velocity-level constraint makes the density rate vanish at
+    :math:`x_n`; the density change over a step is then :math:`O(\Delta t^2)` (the curvature of the
+    summation density along the motion: 0.9 % a step at the advective CFL of the Taylor-Green
+    vortex, accumulating). With ``density_feedback = beta`` the constraint asks that the density
+    error :math:`\rho_a - \rho_0` be removed at the rate beta per step,
+
+    .. math:: D_w G(\mathbf{v}^{n+1/2} + \theta\mathbf{v}^{n-1/2}) =
+        -(1+\theta)\,\frac{\beta}{\Delta t}\,D_w(\rho - \rho_0),
+
+    i.e. the rhs of the system gains :math:`(1+\theta)\beta D_w(\rho - \rho_0)/\Delta t` (a
+    Baumgarte term; Shao & Lo's density-invariant ISPH is beta = 1 on its own). In a box without a
+    Dirichlet value its mean is removed with the rest of the rhs (a uniform density offset, such as
+    a stretched lattice's, is no compression). ``Scene.projection = "standard"`` is
+    ``theta = 0, incremental = False, density_feedback = 1``. On the dam break (a/20, the paper's
+    form, unilateral walls) a compression-only feedback of 0.5 stopped the run at t = 0.045 s
+    (12 % density error) against t = 0.96 s without: it is not used there.
     """
     if constraint not in ("velocity", "position"):
         raise ValueError(f"constraint={constraint!r}; allowed: 'velocity', 'position'")
@@ -413,10 +449,12 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
         raise ValueError(f"wall_contact={wall_contact!r}; allowed: 'bilateral', 'unilateral'")
     if wall_contact == "unilateral" and constraint != "velocity":
         raise ValueError("wall_contact='unilateral' needs constraint='velocity'")
+    if not density_feedback >= 0.0:
+        raise ValueError(f"density_feedback={density_feedback!r}; expected a number >= 0")
     if not 0.0 <= theta <= 1.0:
         raise ValueError(f"theta={theta!r}; expected a number in [0, 1]")
-    if not 0.0 < free_surface_threshold < 1.0:
-        raise ValueError(f"free_surface_threshold={free_surface_threshold!r}; expected a number in (0, 1)")
+    if not 0.0 <= free_surface_threshold < 1.0:
+        raise ValueError(f"free_surface_threshold={free_surface_threshold!r}; expected a number in [0, 1)")
     def get_solver(dtype):
         if solver is not None:
             return solver
@@ -455,7 +493,16 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
         nbrs = neighbor.update(state.position, nbrs)
         pairs = pairs_of(nbrs)
         x, v, p_old = state.position, state.velocity, state.pressure_half
+        if not incremental:
+            p_old = jnp.zeros_like(p_old)
         fluid = particles.fluid[:, None]
+        overflow = did_overflow(nbrs)
+        shifting = system.model.shifting
+        if shifting is not None:  # opt-in, non-variational: see vsph_jax.shifting (as in the explicit step)
+            x, v = shifting(x, v, density(x, system, pairs), system, pairs)
+            nbrs = neighbor.update(x, nbrs)
+            pairs = pairs_of(nbrs)
+            overflow = overflow | did_overflow(nbrs)
 
         ps = pressure_system(x, system, pairs, dt, free_surface_threshold, stabilization)
         slv = get_solver(x.dtype)
@@ -488,6 +535,9 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
         def velocity_increment(ps):
             known, no_dirichlet, solve = solver_for(ps)
             rhs = ps.restrict(ps.weight * ps.density_rate(v_tilde + theta * v)) - ps.apply_from(known)
+            if density_feedback:
+                err = ps.rho - system.model.rest_density
+                rhs = rhs + (1.0 + theta) * density_feedback / dt * ps.restrict(ps.weight * err)
             y, info = solve(rhs)
             return y + known, info, no_dirichlet
 
@@ -531,7 +581,7 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
         new_state = State(position=x_new, velocity=v_new, pressure=p_mean, time=state.time + dt, step=state.step + 1,
                           pressure_half=p_new)
         energy = kinetic_energy(0.5 * (v + v_new), particles) + external_energy(x, system)
-        stats = step_stats(new_state, ps.rho, system, energy=energy, overflow=did_overflow(nbrs),
+        stats = step_stats(new_state, ps.rho, system, energy=energy, overflow=overflow | did_overflow(nbrs),
                            solver_residual=info.residual, solver_failed=~info.converged,
                            free_surface=jnp.sum(particles.fluid & ~ps.constrained))
         return new_state, nbrs, stats

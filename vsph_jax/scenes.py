@@ -44,6 +44,10 @@ KERNELS = {"cubic_spline": CubicSpline, "wendland_c2": WendlandC2}
 EOS = ("tait", "quadratic")
 WALLS = ("none", "box", "open_top")
 WALL_CONTACT = ("auto", "bilateral", "unilateral")
+# the projection's form (vsph_jax.projection.fractional_step): the paper's central, incremental
+# constraint, or the standard first-order projection with density feedback
+PROJECTION_FORMS = {"central": {},
+                    "standard": {"theta": 0.0, "incremental": False, "density_feedback": 1.0}}
 VELOCITY_FIELDS = ("zero", "taylor_green")
 H_FACTOR_RANGE = (1.0, 2.0)  # h/dx allowed for both kernels (support 2h)
 
@@ -84,6 +88,7 @@ class Scene:
     frame_interval: float | None = None
     headroom: float = 0.0
     wall_contact: str = "auto"
+    projection: str = "central"
     shifting: float = 0.0
     perturbation: float = 0.0
 
@@ -104,6 +109,16 @@ class Scene:
             return self.wall_contact
         return "unilateral" if self.walls == "open_top" else "bilateral"
 
+    @property
+    def projection_options(self) -> dict:
+        """Keyword arguments of :func:`vsph_jax.projection.fractional_step` for this scene: its wall
+        contact, its ``projection`` form (``PROJECTION_FORMS``) and, in a box periodic on every axis,
+        no free-surface detection (a particle rarefied by the flow keeps its constraint)."""
+        options = {"wall_contact": self.contact} | PROJECTION_FORMS[self.projection]
+        if self.walls == "none":  # periodic on every axis: no free surface to detect
+            options["free_surface_threshold"] = 0.0
+        return options
+
 
 def _fail(scene_name, field_name, value, allowed):
     raise SceneError(f"scene {scene_name!r}: {field_name}={value!r} is invalid; {allowed}")
@@ -119,7 +134,8 @@ def _validate(s: Scene):
         _fail(n, "name", s.name, "expected a non-empty string")
     if isinstance(s.dim, bool) or not isinstance(s.dim, int) or s.dim not in (2, 3):
         _fail(n, "dim", s.dim, "allowed: 2 or 3 (an integer)")
-    for fname in ("walls", "kernel", "equation_of_state", "initial_velocity", "description", "wall_contact"):
+    for fname in ("walls", "kernel", "equation_of_state", "initial_velocity", "description", "wall_contact",
+                  "projection"):
         if not isinstance(getattr(s, fname), str):
             _fail(n, fname, getattr(s, fname), "expected a string")
     for fname in ("no_slip", "allow_tension", "hydrostatic_start", "compressible_projection"):
@@ -163,6 +179,8 @@ def _validate(s: Scene):
         _fail(n, "walls", s.walls, f"allowed: {WALLS}")
     if s.wall_contact not in WALL_CONTACT:
         _fail(n, "wall_contact", s.wall_contact, f"allowed: {WALL_CONTACT}")
+    if s.projection not in PROJECTION_FORMS:
+        _fail(n, "projection", s.projection, f"allowed: {tuple(PROJECTION_FORMS)}")
     if s.initial_velocity not in VELOCITY_FIELDS:
         _fail(n, "initial_velocity", s.initial_velocity, f"allowed: {VELOCITY_FIELDS}")
     for fname in ("gravity", "lid_velocity"):
@@ -663,8 +681,6 @@ def build_from_particles(scene: Scene, fluid_position, fluid_velocity, wall_posi
     gravity = None if scene.gravity is None else jnp.asarray(scene.gravity, dtype)
     shifting = None
     if scene.shifting > 0:
-        if method != "wcsph":
-            _fail(scene.name, "shifting", scene.shifting, "particle shifting is implemented for method='wcsph' only")
         shifting = ParticleShifting(coefficient=jnp.asarray(scene.shifting, dtype))
     model = Model(kernel=kernel, h=jnp.asarray(h, dtype), rest_density=jnp.asarray(scene.rest_density, dtype),
                   volumetric=volumetric, gravity=gravity, dissipation=tuple(dissipation), shifting=shifting)
