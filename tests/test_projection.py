@@ -208,7 +208,7 @@ def test_dam_break_stable_at_ten_times_explicit_dt():
 
 def test_standard_form_meets_the_density_feedback_constraint():
     """theta = 0, non-incremental, beta = 1 in a periodic box: D_w G v^{n+1/2} = -beta D_w (rho - rho0)/dt
-    + L dP up to a uniform offset (the removed mean), and the result ignores P^{n-1/2}."""
+    + L dP up to a uniform offset (the removed mean), and P^{n-1/2} is only the solver's starting point."""
     setup = scenes.build(dataclasses.replace(scenes.preset("taylor_green"), dx=1 / 12), dtype=jnp.float64,
                          method="isph")
     search = neighbor_search(setup.system.space, setup.cutoff, setup.skin, format="dense")
@@ -218,12 +218,15 @@ def test_standard_form_meets_the_density_feedback_constraint():
     opts = dict(setup.scene.projection_options | scenes.PROJECTION_FORMS["standard"])
     assert opts["free_surface_threshold"] == 0.0 and opts["density_feedback"] == 1.0
     _, step = fractional_step(search, solver=ConjugateGradient(tol=1e-11, regularization=0.0), **opts)
+    a, nb, stats = step(dataclasses.replace(state, pressure_half=jnp.zeros_like(state.pressure)), nbrs, setup.system, dt)
+    # P^{n-1/2} is only CG's starting point: with an exact solve the step does not depend on it
+    _, dense = fractional_step(search, solver=DenseSolve(), **opts)
     rng = np.random.default_rng(3)
-    a, nb, stats = step(dataclasses.replace(state, pressure_half=jnp.asarray(rng.normal(size=state.pressure.shape))),
-                        nbrs, setup.system, dt)
-    b, _, _ = step(dataclasses.replace(state, pressure_half=jnp.asarray(1e3 * rng.normal(size=state.pressure.shape))),
-                   nbrs, setup.system, dt)
-    np.testing.assert_allclose(np.asarray(a.velocity), np.asarray(b.velocity), rtol=0, atol=1e-9)
+    c, _, _ = dense(dataclasses.replace(state, pressure_half=jnp.zeros_like(state.pressure)), nbrs, setup.system, dt)
+    d, _, _ = dense(dataclasses.replace(state, pressure_half=jnp.asarray(1e3 * rng.normal(size=state.pressure.shape))),
+                    nbrs, setup.system, dt)
+    np.testing.assert_allclose(np.asarray(c.velocity), np.asarray(d.velocity), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(a.velocity), np.asarray(c.velocity), rtol=0, atol=1e-8)
     ps = pressure_system(state.position, setup.system, pairs_of(nb), dt, 0.0, opts["stabilization"]
                          if "stabilization" in opts else 0.05)
     assert bool(ps.constrained.all())

@@ -520,7 +520,7 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
             no_dirichlet = ~jnp.any(ps.unknown & ~ps.constrained)
             n_constrained = jnp.maximum(jnp.sum(ps.constrained), 1)
 
-            def solve(rhs):
+            def solve(rhs, guess=None):
                 # No Dirichlet value (periodic box, closed channel): a uniform pressure exerts no force, so
                 # A is (nearly) singular along the constant and the system is consistent only for a rhs
                 # orthogonal to it (the rhs's mean is the rate of the total SPH volume, round-off and
@@ -528,7 +528,12 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
                 # 2,000 iterations, step 108).
                 mean = jnp.sum(jnp.where(ps.constrained, rhs, 0.0)) / n_constrained
                 rhs = jnp.where(no_dirichlet & ps.constrained, rhs - mean, rhs)
-                return solve_with(ps, slv, diagonal, rhs, scale)
+                if guess is None:
+                    return solve_with(ps, slv, diagonal, rhs, scale)
+                # start from `guess`: solve for the difference (A guess lies in A's range exactly, so only the
+                # physical rhs has its mean removed and the solution does not depend on the guess)
+                y, info = solve_with(ps, slv, diagonal, rhs - ps.apply(guess), scale)
+                return y + guess, info
 
             return known, no_dirichlet, solve
 
@@ -538,7 +543,13 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
             if density_feedback:
                 err = ps.rho - system.model.rest_density
                 rhs = rhs + (1.0 + theta) * density_feedback / dt * ps.restrict(ps.weight * err)
-            y, info = solve(rhs)
+            if incremental:
+                y, info = solve(rhs)
+                return y + known, info, no_dirichlet
+            # the whole pressure: CG starts from the last step's (P^{n-1/2} = that step's dP) by solving
+            # for the difference; from zero, float32 CG stalled at 1.01e-3 > tol on the 4,851-particle
+            # dam break (the whole hydrostatic pressure each step)
+            y, info = solve(rhs, guess=jnp.where(ps.constrained, state.pressure_half, 0.0))
             return y + known, info, no_dirichlet
 
         if constraint == "velocity":
