@@ -242,6 +242,14 @@ def chart(args) -> dict:
                 "reference": {"resolution": ref["resolution"], "factor": ref["factor"]}}
             r["front_vs_martin_moyce"] = dam_error_vs_martin_moyce(r)
         runs.extend(dam)
+    if args.merge and (args.out / "bench_chart.json").exists():
+        # keep the other methods' runs from the previous report (rerun one method only; each method's
+        # dam-break errors are against its own finest run, so they do not mix)
+        old = json.loads((args.out / "bench_chart.json").read_text())
+        if old["t_end"] != {"taylor_green": t_tgv, "dam_break": t_dam}:
+            raise SystemExit(f"--merge: the stored chart ran to {old['t_end']}, this one to "
+                             f"{ {'taylor_green': t_tgv, 'dam_break': t_dam} }; rerun every method")
+        runs = [r for r in old["runs"] if r["method"] not in args.methods] + runs
     return finish_chart(runs, args, t_tgv, t_dam)
 
 
@@ -328,7 +336,7 @@ def stability(args) -> dict:
         runs = kept + [_strip(r, keep_frames=False) for r in runs]
     report = {"benchmark": "stability map", "machine": machine(), "dtype": args.dtype,
               "energy_tolerance": ENERGY_TOLERANCE, "t_end": {"dam_break": t_dam, "taylor_green": t_tgv},
-              "particle_shifting": {"wcsph": SHIFTING, "isph": "not available (the projection refuses shifting)"},
+              "particle_shifting": {"wcsph": SHIFTING, "isph": "not run here (validate_taylor_green_shifting_isph.json)"},
               "runs": [_strip(r, keep_frames=False) for r in runs]}
     _plot_stability(report, args.out / "bench_stability.png", methods, factors)
     return report
@@ -862,7 +870,7 @@ def main(argv=None):
     ap.add_argument("--small", action="store_true", help="tiny sizes (the test suite)")
     ap.add_argument("--install", action="store_true", help="peers: install each peer into its own venv first")
     ap.add_argument("--work", default="/tmp/vsph_peers_work", help="peers: scratch folder for their outputs")
-    ap.add_argument("--merge", action="store_true", help="stability: keep the other methods' runs of the "
+    ap.add_argument("--merge", action="store_true", help="chart, stability: keep the other methods' runs of the "
                                                            "existing OUT/bench_stability.json")
     ap.add_argument("--from-json", action="store_true", help="chart: recompute errors and the picture from the "
                                                                  "runs in OUT/bench_chart.json")
