@@ -56,6 +56,7 @@ PEERS_DIR = Path(os.environ.get("VSPH_PEERS_DIR", Path.home() / ".cache" / "vsph
 ENERGY_TOLERANCE = 0.05
 #: the explicit scheme's Taylor-Green remedy (vsph_jax.shifting): constant-D shifting and a 0.001 dx jitter
 SHIFTING = {"shifting": "0.1", "perturbation": "0.001"}
+STANDARD = {"projection": "standard"}
 
 
 def variants(method: str, case: str):
@@ -135,7 +136,8 @@ def run_case(case: str, method: str, resolution, factor: float, t_end: float, dt
         failure = {"reason": err.reason, "step": err.step, "time": err.time, "particle": err.particle}
         summary = err.summary
     wall = time.perf_counter() - t0
-    out = {"case": case, "method": method, "label": method + (" + shifting" if scene.shifting > 0 else ""),
+    out = {"case": case, "method": method, "label": method + (" + shifting" if scene.shifting > 0 else "")
+           + (" standard" if method == "isph" and scene.projection == "standard" else ""),
            "shifting": scene.shifting, "perturbation": scene.perturbation, "resolution": resolution, "dx": dx,
            "factor": factor,
            "dt": factor * base_dt, "dt_default": base_dt, "t_end": t_end, "particles": setup.n_fluid + setup.n_wall,
@@ -315,7 +317,9 @@ def stability(args) -> dict:
     runs = []
     for method in args.methods:
         for case, res, t_end in (("dam_break", dam_res, t_dam), ("taylor_green", tgv_res, t_tgv)):
-            for over in variants(method, case):
+            # the projection's standard form (Scene.projection) on the dam break, beside the paper's
+            extra = [STANDARD] if (method == "isph" and case == "dam_break") else []
+            for over in variants(method, case) + extra:
                 for n in res:
                     for f in factors:
                         if case == "taylor_green" and f < 1 and not args.small:
@@ -355,6 +359,8 @@ def _plot_stability(report, path, methods, factors):
     panels = [(m, c) for m in methods for c in ("dam_break", "taylor_green")]
     if "wcsph" in methods:
         panels.insert(panels.index(("wcsph", "taylor_green")) + 1, ("wcsph + shifting", "taylor_green"))
+    if "isph" in methods:
+        panels.insert(panels.index(("isph", "taylor_green")) + 1, ("isph standard", "dam_break"))
     cols = 3 if len(panels) > 4 else 2
     rows_n = -(-len(panels) // cols)
     fig, axes = plt.subplots(rows_n, cols, figsize=(5.5 * cols, 3.2 * rows_n), squeeze=False)
