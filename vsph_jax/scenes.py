@@ -171,18 +171,11 @@ def _validate(s: Scene):
         _fail(n, "h_factor", s.h_factor, f"the kernels support h/dx in [{H_FACTOR_RANGE[0]}, {H_FACTOR_RANGE[1]}] "
               f"(fewer neighbours than h/dx = 1 gives are too few for the summation density, more than 2 is "
               f"needlessly costly)")
-    if s.kernel not in KERNELS:
-        _fail(n, "kernel", s.kernel, f"allowed: {sorted(KERNELS)}")
-    if s.equation_of_state not in EOS:
-        _fail(n, "equation_of_state", s.equation_of_state, f"allowed: {EOS}")
-    if s.walls not in WALLS:
-        _fail(n, "walls", s.walls, f"allowed: {WALLS}")
-    if s.wall_contact not in WALL_CONTACT:
-        _fail(n, "wall_contact", s.wall_contact, f"allowed: {WALL_CONTACT}")
-    if s.projection not in PROJECTION_FORMS:
-        _fail(n, "projection", s.projection, f"allowed: {tuple(PROJECTION_FORMS)}")
-    if s.initial_velocity not in VELOCITY_FIELDS:
-        _fail(n, "initial_velocity", s.initial_velocity, f"allowed: {VELOCITY_FIELDS}")
+    choices = {"kernel": tuple(sorted(KERNELS)), "equation_of_state": EOS, "walls": WALLS, "wall_contact": WALL_CONTACT,
+               "projection": tuple(PROJECTION_FORMS), "initial_velocity": VELOCITY_FIELDS}
+    for fname, allowed in choices.items():
+        if getattr(s, fname) not in allowed:
+            _fail(n, fname, getattr(s, fname), f"allowed: {allowed}")
     for fname in ("gravity", "lid_velocity"):
         v = getattr(s, fname)
         if v is not None and (not isinstance(v, tuple) or len(v) != s.dim or not all(_finite_number(x) for x in v)):
