@@ -113,28 +113,37 @@ class WallVelocity(Parameter):
         return eqx.tree_at(lambda s: s.velocity, state, v), system
 
 
-class Viscosity(Parameter):
+class _DissipationField(Parameter):
+    """One field of a dissipation term in ``system.model.dissipation`` (subclasses name the term and field)."""
+
+    _term = None
+    _field = ""
+
+    def _index(self, system):
+        return _dissipation_index(system, self._term, type(self).__name__)
+
+    def get(self, state, system):
+        return getattr(system.model.dissipation[self._index(system)], self._field)
+
+    def set(self, state, system, value):
+        k = self._index(system)
+        old = getattr(system.model.dissipation[k], self._field)
+        return state, eqx.tree_at(lambda s: getattr(s.model.dissipation[k], self._field), system,
+                                  jnp.asarray(value, old.dtype))
+
+
+class Viscosity(_DissipationField):
     """Kinematic viscosity nu of the Morris term (Rayleigh function of lagrangian.py)."""
 
-    def get(self, state, system):
-        return system.model.dissipation[_dissipation_index(system, MorrisViscosity, "Viscosity")].viscosity
-
-    def set(self, state, system, value):
-        k = _dissipation_index(system, MorrisViscosity, "Viscosity")
-        old = system.model.dissipation[k].viscosity
-        return state, eqx.tree_at(lambda s: s.model.dissipation[k].viscosity, system, jnp.asarray(value, old.dtype))
+    _term = MorrisViscosity
+    _field = "viscosity"
 
 
-class ArtificialViscosity(Parameter):
+class ArtificialViscosity(_DissipationField):
     """Monaghan's alpha."""
 
-    def get(self, state, system):
-        return system.model.dissipation[_dissipation_index(system, _AV, "ArtificialViscosity")].alpha
-
-    def set(self, state, system, value):
-        k = _dissipation_index(system, _AV, "ArtificialViscosity")
-        old = system.model.dissipation[k].alpha
-        return state, eqx.tree_at(lambda s: s.model.dissipation[k].alpha, system, jnp.asarray(value, old.dtype))
+    _term = _AV
+    _field = "alpha"
 
 
 def _gravity(system, name):
