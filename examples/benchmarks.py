@@ -244,15 +244,21 @@ def chart(args) -> dict:
                 "reference": {"resolution": ref["resolution"], "factor": ref["factor"]}}
             r["front_vs_martin_moyce"] = dam_error_vs_martin_moyce(r)
         runs.extend(dam)
-    if args.merge and (args.out / "bench_chart.json").exists():
-        # keep the other methods' runs from the previous report (rerun one method only; each method's
-        # dam-break errors are against its own finest run, so they do not mix)
-        old = json.loads((args.out / "bench_chart.json").read_text())
-        if old["t_end"] != {"taylor_green": t_tgv, "dam_break": t_dam}:
-            raise SystemExit(f"--merge: the stored chart ran to {old['t_end']}, this one to "
-                             f"{ {'taylor_green': t_tgv, 'dam_break': t_dam} }; rerun every method")
-        runs = [r for r in old["runs"] if r["method"] not in args.methods] + runs
+    # each method's dam-break errors are against its own finest run, so merged methods do not mix
+    runs = _kept_runs(args, "bench_chart.json", {"taylor_green": t_tgv, "dam_break": t_dam}) + runs
     return finish_chart(runs, args, t_tgv, t_dam)
+
+
+def _kept_runs(args, name: str, t_end: dict) -> list:
+    """With ``--merge``: the other methods' runs of the stored report ``OUT/name`` (rerun one method
+    only); refused if the stored report ran to other end times."""
+    path = args.out / name
+    if not (args.merge and path.exists()):
+        return []
+    old = json.loads(path.read_text())
+    if old["t_end"] != t_end:
+        raise SystemExit(f"--merge: {path} ran to {old['t_end']}, this run to {t_end}; rerun every method")
+    return [r for r in old["runs"] if r["method"] not in args.methods]
 
 
 def finish_chart(runs, args, t_tgv, t_dam) -> dict:
@@ -331,13 +337,9 @@ def stability(args) -> dict:
                         r["error_at_end"] = None if err is None else {"max_speed": err[0], "l2": err[1]}
                         runs.append(r)
                         _say(r)
-    methods = list(args.methods)
-    if args.merge and (args.out / "bench_stability.json").exists():
-        # keep the other methods' runs from the previous report (rerun one method only)
-        old = json.loads((args.out / "bench_stability.json").read_text())["runs"]
-        kept = [r for r in old if r["method"] not in args.methods]
-        methods = [m for m in ("wcsph", "isph") if m in args.methods or any(r["method"] == m for r in kept)]
-        runs = kept + [_strip(r, keep_frames=False) for r in runs]
+    kept = _kept_runs(args, "bench_stability.json", {"dam_break": t_dam, "taylor_green": t_tgv})
+    methods = [m for m in ("wcsph", "isph") if m in args.methods or any(r["method"] == m for r in kept)]
+    runs = kept + runs
     report = {"benchmark": "stability map", "machine": machine(), "dtype": args.dtype,
               "energy_tolerance": ENERGY_TOLERANCE, "t_end": {"dam_break": t_dam, "taylor_green": t_tgv},
               "particle_shifting": {"wcsph": SHIFTING, "isph": "not run here (validate_taylor_green_shifting_isph.json)"},
@@ -877,7 +879,7 @@ def main(argv=None):
     ap.add_argument("--install", action="store_true", help="peers: install each peer into its own venv first")
     ap.add_argument("--work", default="/tmp/vsph_peers_work", help="peers: scratch folder for their outputs")
     ap.add_argument("--merge", action="store_true", help="chart, stability: keep the other methods' runs of the "
-                                                           "existing OUT/bench_stability.json")
+                                                           "existing OUT/bench_chart.json or bench_stability.json")
     ap.add_argument("--from-json", action="store_true", help="chart: recompute errors and the picture from the "
                                                                  "runs in OUT/bench_chart.json")
     ap.add_argument("--out", type=Path, default=RESULTS)

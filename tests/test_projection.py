@@ -227,8 +227,8 @@ def test_standard_form_meets_the_density_feedback_constraint():
                     nbrs, setup.system, dt)
     np.testing.assert_allclose(np.asarray(c.velocity), np.asarray(d.velocity), rtol=0, atol=1e-9)
     np.testing.assert_allclose(np.asarray(a.velocity), np.asarray(c.velocity), rtol=0, atol=1e-8)
-    ps = pressure_system(state.position, setup.system, pairs_of(nb), dt, 0.0, opts["stabilization"]
-                         if "stabilization" in opts else 0.05)
+    assert "stabilization" not in opts
+    ps = pressure_system(state.position, setup.system, pairs_of(nb), dt, 0.0, 0.05)  # fractional_step's default
     assert bool(ps.constrained.all())
     err = np.asarray(ps.rho) - 1000.0
     assert np.abs(err).max() > 1.0  # the perturbed lattice has density errors to remove

@@ -187,7 +187,7 @@ def _host_state(state: State) -> dict:
             for f in dataclasses.fields(state)}
 
 
-# Measured (README, "Neighbour formats"): the explicit step is ~1.3x faster with the sparse list (its
+# Measured (README, "Benchmarks"): the explicit step is ~1.3x faster with the sparse list (its
 # reverse-mode forces scatter either way); the projection's CG applies the linearised operator ~13
 # times a step and is ~1.6x faster with the dense list (gathers; 62 ms against 100 ms a step at 4,851).
 DEFAULT_FORMAT = {"wcsph": "sparse", "isph": "dense"}
@@ -222,7 +222,7 @@ def simulate(
         method: ``"wcsph"`` (explicit, eq. 10) or ``"isph"`` (the projection).
         t_end, frame_interval: override the scene's.
         neighbor_format: ``"dense"`` or ``"sparse"``; default :data:`DEFAULT_FORMAT` of the method
-            (sparse for the explicit step, dense for the projection: README, "Neighbour formats").
+            (sparse for the explicit step, dense for the projection: README, "Benchmarks").
         nbrs: an already allocated neighbour list (e.g. a deliberately small one); its
             format then overrides ``neighbor_format``.
         on_frame: ``callback(index, frame_dict)`` at t = 0 and every frame interval.

@@ -62,12 +62,18 @@ class ParticleShifting(eqx.Module):
         if not 0.0 < self.max_fraction <= 1.0:
             raise ValueError(f"ParticleShifting.max_fraction={self.max_fraction!r}; expected a number in (0, 1]")
 
-    def displacement(self, position, rho, system, pairs) -> jax.Array:
-        r""":math:`\delta\mathbf{r}_a` (N, d), capped, zero for wall particles."""
+    def _kernel_terms(self, position, rho, system, pairs):
+        """grad_a W_ab (masked) and V_b per pair: shared by the shift and the velocity correction."""
         model = system.model
         geom = pair_geometry(position, pairs, system.space, model.kernel, model.h)
         grad_w = jnp.where(geom.mask[..., None], model.kernel.gradient(geom.dx, model.h), 0.0)
         vol_j = pairs.of_j(system.particles.mass / rho)[..., None]
+        return grad_w, vol_j
+
+    def displacement(self, position, rho, system, pairs, terms=None) -> jax.Array:
+        r""":math:`\delta\mathbf{r}_a` (N, d), capped, zero for wall particles."""
+        model = system.model
+        grad_w, vol_j = self._kernel_terms(position, rho, system, pairs) if terms is None else terms
         grad_c = pairs.sum_over_j(vol_j * grad_w)
         dr = -self.coefficient * model.h**2 * grad_c
         cap = self.max_fraction * model.h
@@ -77,11 +83,9 @@ class ParticleShifting(eqx.Module):
 
     def __call__(self, position, velocity, rho, system, pairs):
         """(position, velocity) after the shift; ``rho`` is the summation density at ``position``."""
-        model = system.model
-        dr = self.displacement(position, rho, system, pairs)
-        geom = pair_geometry(position, pairs, system.space, model.kernel, model.h)
-        grad_w = jnp.where(geom.mask[..., None], model.kernel.gradient(geom.dx, model.h), 0.0)
-        vol_j = pairs.of_j(system.particles.mass / rho)[..., None]
+        terms = self._kernel_terms(position, rho, system, pairs)
+        grad_w, vol_j = terms
+        dr = self.displacement(position, rho, system, pairs, terms)
         dv = pairs.of_j(velocity) - pairs.of_i(velocity)
         dr_dot_grad = jnp.sum(pairs.of_i(dr) * grad_w, axis=-1, keepdims=True)
         velocity = velocity + pairs.sum_over_j(vol_j * dv * dr_dot_grad)
