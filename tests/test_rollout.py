@@ -180,6 +180,49 @@ def test_checkpointed_equals_plain(problems):
             break  # the sqrt schedule for 20 steps / every 5 is block 5: checked on isph below
 
 
+def observe_pressure(state, system):
+    """:func:`observe` and the mean fluid pressure (a loss that reads the densities)."""
+    fluid = system.particles.fluid
+    mean_p = jnp.sum(jnp.where(fluid, state.pressure, 0.0)) / jnp.sum(fluid)
+    return jnp.concatenate([observe(state, system), 1e-3 * mean_p[None]])
+
+
+def loss_of_pressure(traj):
+    return jnp.sum(traj.observations**2)
+
+
+def test_symmetric_adjoint_equals_autodiff(problems):
+    """The explicit step's forward-over-reverse adjoint (explicit.py, adjoint="symmetric") gives the
+    gradient of the default reverse-over-reverse one for all nine parameters, for a loss of positions
+    and velocities (the density cotangent is zero and skipped) and one that reads the pressure, and
+    the same forward values; forward mode through it raises."""
+    prob = get_problem(problems, "wcsph")
+    _, sym_step = make_step("wcsph", prob.search, adjoint="symmetric")
+    for obs, loss_fn in ((observe, loss_of), (observe_pressure, loss_of_pressure)):
+        grads, values = [], []
+        for step_fn in (prob.step_fn, sym_step):
+            roll = rollout.rollout(step_fn, N_STEPS, observe=obs, every=EVERY)
+
+            def loss(values, roll=roll):
+                state, system = inverse.apply(prob.params, values, prob.state, prob.system)
+                return loss_fn(roll(state, prob.nbrs, system, prob.dt))
+
+            value, grad = jax.jit(jax.value_and_grad(loss))(prob.values)
+            values.append(float(value))
+            grads.append(grad)
+        assert values[0] == pytest.approx(values[1], rel=1e-13)
+        for key in prob.params:
+            scale = float(jnp.max(jnp.abs(grads[0][key])))
+            assert scale > 0, key
+            np.testing.assert_allclose(grads[1][key], grads[0][key], rtol=1e-9, atol=1e-10 * scale, err_msg=key)
+    with pytest.raises(TypeError, match="custom_vjp"):
+        jax.jvp(lambda v: loss(v), (prob.values,), (prob.values,))
+    with pytest.raises(ValueError, match="adjoint='reverse'"):
+        make_step("wcsph", prob.search, adjoint="reverse")
+    with pytest.raises(ValueError, match="adjoint='symmetric'.*wcsph"):
+        make_step("isph", prob.search, adjoint="symmetric")
+
+
 def test_checkpointed_equals_plain_isph(problems):
     prob = get_problem(problems, "isph")
     ck = rollout.rollout(prob.step_fn, N_STEPS, observe=observe, every=EVERY, gradient=rollout.Checkpointed.sqrt(),

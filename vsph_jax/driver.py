@@ -105,11 +105,15 @@ def plan_steps(t_end: float, dt_max: float, frame_interval: float | None, max_ch
     return dt, chunk, chunks_per_frame, n_frames
 
 
-def make_step(method: str, search: NeighborSearch, projection_options: dict | None = None):
-    """(pressure initialiser or None, step function) for a method."""
+def make_step(method: str, search: NeighborSearch, projection_options: dict | None = None,
+              adjoint: str = "autodiff"):
+    """(pressure initialiser or None, step function) for a method; ``adjoint``: see
+    :func:`~vsph_jax.explicit.central_difference` (the explicit step only)."""
     if method == "wcsph":
-        return None, central_difference(search)[1]
+        return None, central_difference(search, adjoint=adjoint)[1]
     if method == "isph":
+        if adjoint != "autodiff":
+            raise ValueError(f"make_step: adjoint={adjoint!r} is offered for method='wcsph' only, not 'isph'")
         from .projection import fractional_step
 
         return fractional_step(search, **(projection_options or {}))

@@ -39,6 +39,29 @@ Shifting. With ``system.model.shifting`` set (:mod:`vsph_jax.shifting`), each st
 the particles by the Fickian shift and corrects their velocities, then takes the variational step
 from there; the step is then no longer exactly symplectic (off by default).
 
+Reverse mode (``adjoint``). The force is a gradient, :math:`F = \partial_x L - \partial_v R`, so
+the reverse pass of a rollout needs the vector-Jacobian product of a gradient, a second derivative.
+``adjoint="autodiff"`` (default) lets JAX transpose the force computation (reverse over reverse): it
+stores every intermediate of the force pass of every step (about 5.6 MiB a step for 400 particles in
+float64) or recomputes them under a checkpoint. ``adjoint="symmetric"`` uses the symmetry of second
+derivatives instead: for a cotangent w of the force and :math:`\theta` = (x, v, every float of the
+system),
+
+.. math::
+    w^T \frac{\partial F}{\partial \theta}
+    = \frac{\partial}{\partial \theta}\Big(w\cdot\partial_x L - w\cdot\partial_v R\Big)
+    = \frac{d}{d\epsilon}\,\nabla_\theta\Big[L(x + \epsilon w, v) - R(x, v + \epsilon w, \rho(x))\Big]_{\epsilon=0},
+
+one ``jax.jvp`` of ``jax.grad`` (forward over reverse) evaluated from the step's inputs alone: no
+intermediate of the force pass is stored, so a plain rollout gradient keeps only the states (about
+0.13 MiB a step for 400 particles) and never recomputes a forward block. The densities, also returned
+(for the pressure and the energy), add :math:`\bar\rho^T \partial\rho/\partial\theta`, skipped at run
+time when that cotangent is zero. The value is the same derivative (``tests/test_rollout.py``: equal to
+the default to round-off for every parameter); the costs are in README.md (``bench_gradient.py``).
+It is a ``custom_vjp``, so it serves reverse mode only: ``jax.jvp`` through a step built with it raises
+JAX's "can't apply forward-mode autodiff (jvp) to a custom_vjp function"; use the default for
+forward mode.
+
 References:
     Kulasegaram & Bonet, eqs. (5)-(11); Marsden & West, Discrete mechanics and
     variational integrators (2001).
@@ -50,18 +73,75 @@ import jax
 import jax.numpy as jnp
 
 from .diagnostics import StepStats, step_stats
-from .lagrangian import System, density, kinetic_energy, lagrangian, pressure, rayleigh_dissipation
+from .lagrangian import (System, density, kinetic_energy, lagrangian, potential_of_density, pressure,
+                         rayleigh_dissipation)
 from .neighbors import NeighborList, NeighborSearch, did_overflow, pairs_of
 from .particles import State
 
-__all__ = ["central_difference"]
+__all__ = ["central_difference", "ADJOINTS"]
 
 
-def central_difference(neighbor: NeighborSearch):
+def _force_value(x, v, system: System, pairs):
+    """F(x, v) = dL/dx - dR/dv at densities rho(x) (autodiff); returns (F, rho)."""
+    (_, rho), force = jax.value_and_grad(lagrangian, argnums=0, has_aux=True)(x, v, system, pairs)
+    if system.model.dissipation:
+        force = force - jax.grad(rayleigh_dissipation, argnums=1)(x, v, system, pairs, rho)
+    return force, rho
+
+
+@eqx.filter_custom_vjp
+def _symmetric_force(args, pairs):
+    return _force_value(*args, pairs)
+
+
+@_symmetric_force.def_fwd
+def _symmetric_force_fwd(perturbed, args, pairs):
+    return _force_value(*args, pairs), None  # no residuals: the backward pass starts from the inputs
+
+
+@_symmetric_force.def_bwd
+def _symmetric_force_bwd(residuals, cotangents, perturbed, args, pairs):
+    w, w_rho = cotangents
+    diff, static = eqx.partition(args, eqx.is_inexact_array)
+
+    def potential(diff, e):
+        # dF . w  =  d/de grad_(x,v,theta) [L(x + e w, v) - R(x, v + e w, rho(x))] at e = 0
+        x, v, system = eqx.combine(diff, static)
+        value = lagrangian(x + e * w, v, system, pairs)[0]
+        if system.model.dissipation:
+            value = value - rayleigh_dissipation(x, v + e * w, system, pairs, density(x, system, pairs))
+        return value
+
+    zeros = jax.tree_util.tree_map(jnp.zeros_like, diff)
+    grad = zeros
+    if w is not None:  # None: a symbolic zero (equinox), the output was not differentiated
+        e = jnp.zeros((), w.dtype)
+        grad = jax.jvp(lambda e: jax.grad(potential)(diff, e), (e,), (jnp.ones_like(e),))[1]
+    if w_rho is None:
+        return grad
+
+    def density_vjp(diff):
+        def rho_of(d):
+            x, _, system = eqx.combine(d, static)
+            return density(x, system, pairs)
+
+        return jax.vjp(rho_of, diff)[1](w_rho)[0]
+
+    # a zero density cotangent (no loss reads the pressure or the density) skips that pass at run time
+    grad_rho = jax.lax.cond(jnp.any(w_rho != 0), density_vjp, lambda d: zeros, diff)
+    return jax.tree_util.tree_map(jnp.add, grad, grad_rho)
+
+
+ADJOINTS = ("autodiff", "symmetric")
+
+
+def central_difference(neighbor: NeighborSearch, adjoint: str = "autodiff"):
     """Build the explicit variational step.
 
     Args:
         neighbor: the neighbour-list factory (static structure).
+        adjoint: ``"autodiff"`` or ``"symmetric"``: how reverse mode differentiates the force (see
+            the module docstring); the forward step is the same.
 
     Returns:
         ``(init_fn, step_fn)``. ``init_fn(position, velocity)`` makes a :class:`State`;
@@ -69,6 +149,9 @@ def central_difference(neighbor: NeighborSearch):
         ``system`` and ``dt`` are arguments (not closed over) so that they can be
         differentiated and changed without recompiling.
     """
+
+    if adjoint not in ADJOINTS:
+        raise ValueError(f"central_difference: adjoint={adjoint!r} is not known; allowed: {ADJOINTS}")
 
     def init_fn(position, velocity, time=0.0) -> State:
         return State.create(position, velocity, time)
@@ -86,10 +169,9 @@ def central_difference(neighbor: NeighborSearch):
             pairs = pairs_of(nbrs)
             overflow = overflow | did_overflow(nbrs)
 
-        (lag, rho), dl_dx = jax.value_and_grad(lagrangian, argnums=0, has_aux=True)(x, v, system, pairs)
-        force = dl_dx
-        if system.model.dissipation:
-            force = force - jax.grad(rayleigh_dissipation, argnums=1)(x, v, system, pairs, rho)
+        force, rho = (_symmetric_force((x, v, system), pairs) if adjoint == "symmetric"
+                      else _force_value(x, v, system, pairs))
+        lag = kinetic_energy(v, particles) - potential_of_density(x, rho, system)
 
         fluid = particles.fluid[:, None]
         inv_m = 1.0 / particles.mass[:, None]

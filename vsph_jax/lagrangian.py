@@ -79,6 +79,7 @@ __all__ = [
     "isochoric_energy",
     "volumetric_energy",
     "potential_energy",
+    "potential_of_density",
     "lagrangian",
     "discrete_lagrangian",
     "rayleigh_dissipation",
@@ -431,11 +432,15 @@ def pressure(rho, system: System) -> jax.Array:
     return jnp.where(_tension_kept(J, system), vol.pressure(J), 0.0)
 
 
+def potential_of_density(position, rho, system: System) -> jax.Array:
+    """Pi = Pi_iso + Pi_vol + Pi_ext given the summation densities ``rho`` of ``position``."""
+    return isochoric_energy(position, system) + volumetric_energy(rho, system) + external_energy(position, system)
+
+
 def potential_energy(position, system: System, pairs: Pairs):
     """Pi = Pi_iso + Pi_vol + Pi_ext at ``position``; returns (Pi, rho)."""
     rho = density(position, system, pairs)
-    total = isochoric_energy(position, system) + volumetric_energy(rho, system) + external_energy(position, system)
-    return total, rho
+    return potential_of_density(position, rho, system), rho
 
 
 def lagrangian(position, velocity, system: System, pairs: Pairs):
