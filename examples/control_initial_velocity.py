@@ -26,7 +26,7 @@ import numpy as np  # noqa: E402
 import optax  # noqa: E402
 
 from vsph_jax import inverse, rollout  # noqa: E402
-from vsph_jax.driver import make_step  # noqa: E402
+from vsph_jax.driver import reverse_mode_step  # noqa: E402
 from vsph_jax.neighbors import neighbor_search  # noqa: E402
 from vsph_jax.projection import ConjugateGradient  # noqa: E402
 
@@ -56,7 +56,7 @@ def main(argv=None) -> int:
     # a tight CG tolerance: the implicit gradient's error grows with it (README.md), and L-BFGS's line
     # search needs a loss and gradient that agree
     options = {"solver": ConjugateGradient(tol=1e-8)} if args.method == "isph" else None
-    init_fn, step_fn = make_step(args.method, search, options)
+    init_fn, step_fn, gradient = reverse_mode_step(args.method, search, options)
     n_steps = max(1, int(math.ceil(args.time / setup.dt)))
     dt = jnp.asarray(args.time / n_steps)
     fluid = setup.system.particles.fluid
@@ -65,7 +65,7 @@ def main(argv=None) -> int:
     def centroid(state, system):
         return jnp.sum(mass[:, None] * state.position, axis=0) / jnp.sum(mass)
 
-    roll = rollout.rollout(step_fn, n_steps, observe=centroid, every=n_steps, gradient=rollout.Checkpointed.sqrt(),
+    roll = rollout.rollout(step_fn, n_steps, observe=centroid, every=n_steps, gradient=gradient,
                            init_fn=init_fn)
     target = jnp.asarray(args.target)
     lens = inverse.InitialVelocity()

@@ -29,7 +29,7 @@ import numpy as np  # noqa: E402
 import optax  # noqa: E402
 
 from vsph_jax import inverse, rollout, scenes  # noqa: E402
-from vsph_jax.driver import make_step  # noqa: E402
+from vsph_jax.driver import reverse_mode_step  # noqa: E402
 from vsph_jax.neighbors import neighbor_search  # noqa: E402
 
 from identify_viscosity import non_negative, positive  # noqa: E402
@@ -57,7 +57,7 @@ def main(argv=None) -> int:
     dx, t_end, n_obs = (0.04, 0.2, 4) if args.small else (0.02, 0.3, 6)
     setup = tank(dx, args.method)
     search = neighbor_search(setup.system.space, setup.cutoff, setup.skin, format="dense")
-    init_fn, step_fn = make_step(args.method, search)
+    init_fn, step_fn, gradient = reverse_mode_step(args.method, search)
     per_obs = max(1, int(math.ceil(t_end / n_obs / setup.dt)))
     n_steps = per_obs * n_obs
     dt = jnp.asarray(t_end / n_steps)
@@ -66,7 +66,7 @@ def main(argv=None) -> int:
     def front(state, system):
         return inverse.soft_front(state.position, system.particles.fluid, sharpness)
 
-    roll = rollout.rollout(step_fn, n_steps, observe=front, every=per_obs, gradient=rollout.Checkpointed.sqrt(),
+    roll = rollout.rollout(step_fn, n_steps, observe=front, every=per_obs, gradient=gradient,
                            init_fn=init_fn)
     lens = inverse.Gravity()
 

@@ -28,7 +28,7 @@ import numpy as np  # noqa: E402
 import optax  # noqa: E402
 
 from vsph_jax import inverse, rollout, scenes  # noqa: E402
-from vsph_jax.driver import make_step  # noqa: E402
+from vsph_jax.driver import reverse_mode_step  # noqa: E402
 from vsph_jax.neighbors import neighbor_search  # noqa: E402
 
 
@@ -70,7 +70,7 @@ def main(argv=None) -> int:
     scene = dataclasses.replace(scenes.preset("taylor_green"), dx=1.0 / n_side, viscosity=args.true)
     setup = scenes.build(scene, dtype=jnp.float64, method=args.method)
     search = neighbor_search(setup.system.space, setup.cutoff, setup.skin, format="dense")
-    init_fn, step_fn = make_step(args.method, search)
+    init_fn, step_fn, gradient = reverse_mode_step(args.method, search)
     per_obs = max(1, int(math.ceil(t_end / n_obs / setup.dt)))
     n_steps = per_obs * n_obs
     dt = jnp.asarray(t_end / n_steps)
@@ -80,7 +80,7 @@ def main(argv=None) -> int:
         return 0.5 * jnp.sum(m * jnp.sum(state.velocity**2, axis=-1))
 
     roll = rollout.rollout(step_fn, n_steps, observe=kinetic, every=per_obs,
-                           gradient=rollout.Checkpointed.sqrt(), init_fn=init_fn)
+                           gradient=gradient, init_fn=init_fn)
     lens = inverse.Viscosity()
     truth, _ = rollout.run(roll, setup.state, setup.system, dt, search)
     rng = np.random.default_rng(args.seed)

@@ -14,7 +14,7 @@ import jax
 jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp, numpy as np, matplotlib.pyplot as plt, optax
 from vsph_jax import inverse, rollout, scenes
-from vsph_jax.driver import make_step
+from vsph_jax.driver import reverse_mode_step
 from vsph_jax.neighbors import neighbor_search"""
 
 NOTEBOOKS = {
@@ -26,11 +26,11 @@ NOTEBOOKS = {
         ("code", """from identify_dam_break import tank
 setup = tank(0.04 if SMALL else 0.02, "wcsph")
 search = neighbor_search(setup.system.space, setup.cutoff, setup.skin, format="dense")
-_, step_fn = make_step("wcsph", search)
+_, step_fn, gradient = reverse_mode_step("wcsph", search)  # symmetric adjoint, plain rollout
 n_steps = 40 if SMALL else 300
 fluid = setup.system.particles.fluid
 front = lambda s, sy: inverse.soft_front(s.position, fluid, sharpness=25.0)
-roll = rollout.rollout(step_fn, n_steps, observe=front, every=n_steps, gradient=rollout.Checkpointed.sqrt())
+roll = rollout.rollout(step_fn, n_steps, observe=front, every=n_steps, gradient=gradient)
 dt = jnp.asarray(setup.dt)
 traj, nbrs = rollout.run(roll, setup.state, setup.system, dt, search)
 print(f"{setup.n_fluid} fluid particles, {n_steps} steps: front {float(traj.initial):.4f} -> {float(traj.observations[-1]):.4f} m")"""),
@@ -51,19 +51,19 @@ print("most influential particle:", int(np.argmax(np.where(f, mag, 0))), "at", x
     "identify_viscosity.ipynb": [
         ("md", "# Identifying the viscosity of a Taylor-Green vortex\n\nA twin experiment: kinetic energy "
                "observed at a few times at the true viscosity (with noise), then L-BFGS on log(nu) with gradients "
-               "through the checkpointed rollout (`vsph_jax.inverse.fit`). The script "
+               "through the rollout (`vsph_jax.inverse.fit`; the explicit step's symmetric adjoint, `driver.reverse_mode_step`). The script "
                "`examples/identify_viscosity.py` is the command-line version."),
         ("code", SETUP),
         ("code", """true_nu, guess, noise = 0.01, 0.03, 0.005
 side, t_end, n_obs = (10, 0.2, 4) if SMALL else (20, 0.6, 12)
 setup = scenes.build(dataclasses.replace(scenes.preset("taylor_green"), dx=1 / side, viscosity=true_nu), dtype=jnp.float64)
 search = neighbor_search(setup.system.space, setup.cutoff, setup.skin, format="dense")
-_, step_fn = make_step("wcsph", search)
+_, step_fn, gradient = reverse_mode_step("wcsph", search)  # symmetric adjoint, plain rollout
 per_obs = math.ceil(t_end / n_obs / setup.dt); dt = jnp.asarray(t_end / (per_obs * n_obs))
 def kinetic(s, sy):
     m = jnp.where(sy.particles.fluid, sy.particles.mass, 0.0)
     return 0.5 * jnp.sum(m * jnp.sum(s.velocity**2, axis=-1))
-roll = rollout.rollout(step_fn, per_obs * n_obs, observe=kinetic, every=per_obs, gradient=rollout.Checkpointed.sqrt())
+roll = rollout.rollout(step_fn, per_obs * n_obs, observe=kinetic, every=per_obs, gradient=gradient)
 truth, _ = rollout.run(roll, setup.state, setup.system, dt, search)
 observed = truth.observations * (1 + noise * jnp.asarray(np.random.default_rng(0).normal(size=n_obs)))"""),
         ("code", """lens = inverse.Viscosity()

@@ -385,18 +385,6 @@ def test_ensemble_sharded_over_two_host_devices():
     assert "sharded over [0, 1] ok" in out.stdout
 
 
-@pytest.mark.slow  # 86 s here; the identify_viscosity notebook runs the same fit in the default suite
-def test_identify_viscosity_example_small(tmp_path):
-    sys.path.insert(0, str(ROOT / "examples"))
-    try:
-        import identify_viscosity
-    finally:
-        sys.path.pop(0)
-    code = identify_viscosity.main(["--small", "--out", str(tmp_path)])
-    assert code == 0
-    assert (tmp_path / "identify_viscosity.json").exists() and (tmp_path / "identify_viscosity.png").exists()
-
-
 @pytest.mark.parametrize("name", ["rollout_gradient_map", "identify_viscosity",
                                   pytest.param("control", marks=pytest.mark.slow)])  # control: 117 s here
 def test_notebook_runs_small(name):

@@ -120,6 +120,19 @@ def make_step(method: str, search: NeighborSearch, projection_options: dict | No
     raise ValueError(f"method={method!r} is not known; allowed: {METHODS}")
 
 
+def reverse_mode_step(method: str, search: NeighborSearch, projection_options: dict | None = None):
+    """``(init_fn, step_fn, gradient)`` for rollouts differentiated in reverse mode (fits, losses):
+    the explicit step with its symmetric adjoint and a :class:`~vsph_jax.rollout.Plain` rollout (it
+    stores about one state a step and recomputes nothing: README, "Gradient cost and memory"), the
+    projection with :class:`~vsph_jax.rollout.Checkpointed` blocks of about sqrt(n) steps (its CG
+    steps store more). Forward mode (``jax.jvp``) needs :func:`make_step`'s default adjoint."""
+    from . import rollout
+
+    if method == "wcsph":
+        return (*make_step(method, search, projection_options, adjoint="symmetric"), rollout.Plain())
+    return (*make_step(method, search, projection_options), rollout.Checkpointed.sqrt())
+
+
 def chunk_function(step_fn, n_steps: int, check: FaultCheck | None = None):
     """A jitted ``chunk(state, nbrs, system, dt[, check])`` running ``n_steps`` steps by
     ``lax.scan``; returns the state, the list and the stacked stats (and, given a

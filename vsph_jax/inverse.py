@@ -289,10 +289,18 @@ def fit(rollout_fn: Callable, apply_fn: Callable, loss_fn: Callable, theta, stat
         return loss_fn(traj, th), traj
 
     value_and_grad = jax.jit(jax.value_and_grad(objective, has_aux=True))
-    value_only = jax.jit(lambda th, nbrs: objective(th, nbrs)[0])
     import optax
 
     extra_args = isinstance(optimizer, optax.GradientTransformationExtraArgs)
+
+    @jax.jit
+    def update(grad, opt_state, theta, loss, nbrs):
+        # one compiled update: an eager optax.lbfgs update would compile its line search's while loop
+        # anew at every iteration (its value_fn is a new closure each time; ~10 s each, measured)
+        if extra_args:  # e.g. optax.lbfgs, whose line search evaluates the loss
+            return optimizer.update(grad, opt_state, theta, value=loss, grad=grad,
+                                    value_fn=lambda th: objective(th, nbrs)[0])
+        return optimizer.update(grad, opt_state, theta)
 
     def allocate(th, extra):
         s, _ = apply_fn(th, state, system)
@@ -300,7 +308,9 @@ def fit(rollout_fn: Callable, apply_fn: Callable, loss_fn: Callable, theta, stat
 
     t0 = _time.perf_counter()
     nbrs = allocate(theta, extra_capacity)
-    opt_state = optimizer.init(theta)
+    # strong types (optax's init leaves weakly typed scalars, and the update's output would then retrace it)
+    opt_state = jax.tree_util.tree_map(lambda a: jnp.array(a, dtype=a.dtype) if isinstance(a, jax.Array) else a,
+                                       optimizer.init(theta))
     history = []
     for it in range(iterations + 1):
         for retry in range(MAX_REALLOCATIONS + 1):
@@ -321,11 +331,7 @@ def fit(rollout_fn: Callable, apply_fn: Callable, loss_fn: Callable, theta, stat
             callback(it, loss, theta)
         if it == iterations or (tol_loss is not None and loss < tol_loss):
             break
-        if extra_args:  # e.g. optax.lbfgs, whose line search evaluates the loss
-            updates, opt_state = optimizer.update(grad, opt_state, theta, value=jnp.asarray(loss), grad=grad,
-                                                  value_fn=lambda th: value_only(th, nbrs))
-        else:
-            updates, opt_state = optimizer.update(grad, opt_state, theta)
+        updates, opt_state = update(grad, opt_state, theta, jnp.asarray(loss, dtype=traj.state.position.dtype), nbrs)
         theta = jax.tree_util.tree_map(lambda a, u: a + u, theta, updates)
         if all(bool(jnp.all(jnp.abs(u) <= 1e-10 * (1.0 + jnp.abs(a))))
                for a, u in zip(jax.tree_util.tree_leaves(theta), jax.tree_util.tree_leaves(updates))):
