@@ -59,6 +59,8 @@ def main(argv=None):
     ap.add_argument("--dtype", default="float32", choices=("float32", "float64"))
     ap.add_argument("--tolerance", type=float, default=None, help="exit 1 if the L-inf error / U exceeds it")
     ap.add_argument("--small", action="store_true", help="dx = 1/20 to t = 0.5 s")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="scene override as for `vsph run --set` (e.g. projection=standard); repeatable")
     ap.add_argument("--out", type=Path, default=HERE / "results")
     args = ap.parse_args(argv)
     import jax.numpy as jnp
@@ -72,7 +74,12 @@ def main(argv=None):
     if not dx > 0 or not t_end > 0 or not args.window > 0:
         ap.error(f"--dx {dx}, --t-end {t_end}, --window {args.window}: expected positive numbers")
     window = min(args.window, t_end)
-    scene = scenes.apply_overrides(base, {"dx": str(dx), "t_end": str(t_end), "frame_interval": str(window)})
+    try:
+        overrides = scenes.parse_overrides(args.set)
+    except ValueError as err:
+        ap.error(str(err))
+    overrides.update({"dx": str(dx), "t_end": str(t_end), "frame_interval": str(window)})
+    scene = scenes.apply_overrides(base, overrides)
     setup = scenes.build(scene, dtype=getattr(jnp, args.dtype), method=args.method)
     model = setup.system.model
     u_ghia, v_ghia = ghia(100 if args.scene.endswith("100") else 1000)
@@ -100,14 +107,15 @@ def main(argv=None):
     if len(frames) >= 2:
         _, u0, v0 = frames[-2]
         change = float(max(np.max(np.abs(u - u0)), np.max(np.abs(v - v0))) / lid)
-    report = {"scene": args.scene, "method": args.method, "dtype": args.dtype, "dx": dx, "t_end": t_end,
+    report = {"scene": args.scene, "method": args.method, "overrides": args.set, "dtype": args.dtype, "dx": dx, "t_end": t_end,
               "particles": setup.n_fluid, "steps": result.summary["steps"], "dt": result.summary["dt"],
               "wall_time_s": wall, "linf_u_over_lid": err_u, "linf_v_over_lid": err_v,
               "profile_change_over_window": change, "window_s": window,
               "u": {"y": u_ghia[:, 0].tolist(), "sph": u.tolist(), "ghia": u_ghia[:, 1].tolist()},
               "v": {"x": v_ghia[:, 0].tolist(), "sph": v.tolist(), "ghia": v_ghia[:, 1].tolist()}}
     args.out.mkdir(parents=True, exist_ok=True)
-    stem = args.out / f"validate_cavity_{args.scene}_{args.method}"
+    form = f"_{scene.projection}" if args.method == "isph" else ""
+    stem = args.out / f"validate_cavity_{args.scene}_{args.method}{form}"
     Path(f"{stem}.json").write_text(json.dumps(report, indent=1))
     import matplotlib
 

@@ -23,7 +23,7 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 
 
-def run(method, n, t_end, dtype, overrides=()):
+def run(method, n, t_end, dtype, overrides=None):
     import jax.numpy as jnp
 
     from vsph_jax import scenes
@@ -31,7 +31,7 @@ def run(method, n, t_end, dtype, overrides=()):
 
     scene = scenes.apply_overrides(scenes.preset("taylor_green"), {"dx": str(1.0 / n), "t_end": str(t_end),
                                                                   "frame_interval": str(min(0.1, t_end)),
-                                                                  **dict(overrides)})
+                                                                  **(overrides or {})})
     setup = scenes.build(scene, dtype=getattr(jnp, dtype), method=method)
     re = scene.reference_speed * 1.0 / scene.viscosity
     rows = []
@@ -73,9 +73,12 @@ def main(argv=None):
         args.n, args.t_end = [20], 0.2
     if any(n < 4 for n in args.n) or not args.t_end > 0:
         ap.error(f"--n {args.n} --t-end {args.t_end}: expected n >= 4 and a positive end time")
-    overrides = [tuple(kv.split("=", 1)) for kv in args.set]
-    if any(len(kv) != 2 for kv in overrides):
-        ap.error(f"--set {args.set}: expected KEY=VALUE")
+    from vsph_jax.scenes import parse_overrides
+
+    try:
+        overrides = parse_overrides(args.set)
+    except ValueError as err:
+        ap.error(str(err))
     runs = []
     for method in args.methods:
         for n in args.n:
@@ -85,9 +88,9 @@ def main(argv=None):
             print(f"{method} {n}x{n}: up to t = {last['time']:.2f} max |speed error| {r['max_abs_speed_error']:.3f}, "
                   f"L2 at the end {last['l2_error']:.3f}, failure {r['failure']}, {r['wall_time_s']:.1f} s", flush=True)
     args.out.mkdir(parents=True, exist_ok=True)
-    stem = args.out / ("validate_taylor_green" + ("_shifting" if "shifting" in dict(overrides) else "")
+    stem = args.out / ("validate_taylor_green" + ("_shifting" if "shifting" in overrides else "")
                        + ("_isph" if args.methods == ["isph"] else ""))
-    Path(f"{stem}.json").write_text(json.dumps({"dtype": args.dtype, "t_end": args.t_end, "overrides": dict(overrides),
+    Path(f"{stem}.json").write_text(json.dumps({"dtype": args.dtype, "t_end": args.t_end, "overrides": overrides,
                                                 "runs": runs}, indent=1))
     import matplotlib
 

@@ -89,16 +89,6 @@ def _list() -> int:
     return 0
 
 
-def _parse_sets(items):
-    out = {}
-    for item in items:
-        if "=" not in item:
-            raise ValueError(f"--set {item!r}: expected KEY=VALUE")
-        key, value = item.split("=", 1)
-        out[key.strip()] = value
-    return out
-
-
 def _check_options(args) -> None:
     """Options that are not scene fields; one-line errors before any heavy import."""
     if args.checkpoint_every is not None and args.checkpoint_every < 1:
@@ -117,9 +107,9 @@ def _requested_scene(args):
     """The scene the command line asks for, or ``None`` (resume with nothing to compare)."""
     import os
 
-    from .scenes import apply_overrides, load_toml, preset
+    from .scenes import apply_overrides, load_toml, parse_overrides, preset
 
-    overrides = _parse_sets(args.set)
+    overrides = parse_overrides(args.set)
     for key, value in (("dx", args.dx), ("t_end", args.t_end), ("frame_interval", args.frame_interval)):
         if value is not None:
             overrides[key] = value

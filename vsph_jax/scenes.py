@@ -317,6 +317,17 @@ def _tuplify(v):
     return float(v) if isinstance(v, int) and not isinstance(v, bool) else v
 
 
+def parse_overrides(items) -> dict:
+    """``["key=value", ...]`` (the ``--set`` options of the CLI and the scripts) as a dict of strings."""
+    out = {}
+    for item in items:
+        if "=" not in item:
+            raise ValueError(f"--set {item!r}: expected KEY=VALUE")
+        key, value = item.split("=", 1)
+        out[key.strip()] = value
+    return out
+
+
 def apply_overrides(scene: Scene, overrides: dict) -> Scene:
     """``dataclasses.replace`` with type checks; values may be strings (``--set``)."""
     changes = {k: _coerce(scene, k, v) for k, v in overrides.items()}
