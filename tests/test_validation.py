@@ -46,6 +46,17 @@ def test_cavity_small_runs(tmp_path):
     assert all(abs(u) <= 1.5 for u in report["u"]["sph"])  # bounded by the lid speed (with margin)
 
 
+def test_cavity_small_runs_with_the_projection_standard_form(tmp_path):
+    """The projection's standard form with shifting (the Re = 100 validation's settings, README) runs the
+    coarse cavity to its end; a fault (density, wall crossing) would raise SimulationError here."""
+    sets = ["projection=standard", "shifting=0.3", "cfl=0.125"]
+    argv = ["--small", "--method", "isph", "--out", str(tmp_path)] + [a for kv in sets for a in ("--set", kv)]
+    assert _script("validate_cavity").main(argv) == 0
+    report = json.loads((tmp_path / "validate_cavity_cavity_re100_isph_standard.json").read_text())
+    assert report["overrides"] == sets and report["t_end"] == 0.5
+    assert all(abs(u) <= 1.5 for u in report["u"]["sph"])
+
+
 def test_taylor_green_small_records_each_method(tmp_path):
     assert _script("validate_taylor_green").main(["--small", "--out", str(tmp_path)]) == 0
     report = json.loads((tmp_path / "validate_taylor_green.json").read_text())
