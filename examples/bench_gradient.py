@@ -5,7 +5,8 @@ jitted forward rollout, of the jitted gradient of a loss of it (Plain and Checkp
 with the explicit step's two reverse-mode adjoints, ``autodiff`` and ``symmetric``), and
 XLA's temporary-buffer size of each compiled function (``compiled.memory_analysis()``: the peak
 working memory XLA plans for, the quantity checkpointing reduces). Writes
-examples/results/bench_gradient.json and bench_gradient.png (bench_gradient_side<S>.* with --side S).
+examples/results/bench_gradient.json and bench_gradient.png (bench_gradient[_isph][_side<S>].* with
+--method isph and --side S).
 
     python examples/bench_gradient.py                 # n = 50, 100, 200, 400 on 20 x 20
     python examples/bench_gradient.py --small         # n = 20, 40, 80 on 10 x 10
@@ -30,6 +31,7 @@ import numpy as np  # noqa: E402
 from vsph_jax import inverse, rollout, scenes  # noqa: E402
 from vsph_jax.driver import make_step  # noqa: E402
 from vsph_jax.neighbors import neighbor_search  # noqa: E402
+from vsph_jax.projection import ConjugateGradient  # noqa: E402
 
 
 VARIANTS = (("autodiff", "plain"), ("autodiff", "checkpointed"), ("symmetric", "plain"),
@@ -61,22 +63,35 @@ def main(argv=None):
     p.add_argument("--steps", type=int, nargs="+", default=None)
     p.add_argument("--side", type=int, default=None, help="particles per side")
     p.add_argument("--repeats", type=int, default=7)
+    p.add_argument("--method", choices=("wcsph", "isph"), default="wcsph",
+                   help="isph: the projection's standard form with shifting (the settings that keep the vortex "
+                        "running), CG tol 1e-8, default adjoint only")
     p.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results")
     args = p.parse_args(argv)
     side = args.side or (10 if args.small else 20)
     steps = args.steps or ([20, 40, 80] if args.small else [50, 100, 200, 400])
-    setup = scenes.build(dataclasses.replace(scenes.preset("taylor_green"), dx=1.0 / side), dtype=jnp.float64)
+    scene = dataclasses.replace(scenes.preset("taylor_green"), dx=1.0 / side)
+    if args.method == "isph":
+        scene = dataclasses.replace(scene, projection="standard", shifting=0.3, perturbation=0.001, cfl=0.125)
+    setup = scenes.build(scene, dtype=jnp.float64, method=args.method)
     search = neighbor_search(setup.system.space, setup.cutoff, setup.skin, format="dense")
     dt = jnp.asarray(setup.dt)
     nbrs = search.allocate(setup.state.position, extra_capacity=4)
     lens = inverse.Viscosity()
     nu = lens.get(setup.state, setup.system)
     inputs = (nu, setup.state.position, setup.state.velocity)
-    steppers = {adjoint: make_step("wcsph", search, adjoint=adjoint)[1] for adjoint in ("autodiff", "symmetric")}
+    if args.method == "wcsph":
+        init_fn, variants = None, VARIANTS
+        steppers = {adjoint: make_step("wcsph", search, adjoint=adjoint)[1] for adjoint in ("autodiff", "symmetric")}
+    else:
+        options = scene.projection_options | {"solver": ConjugateGradient(tol=1e-8)}
+        init_fn, step_fn = make_step("isph", search, options)
+        variants, steppers = VARIANTS[:2], {"autodiff": step_fn}
     strategies = {"plain": rollout.Plain(), "checkpointed": rollout.Checkpointed.sqrt()}
 
     def loss_of(step_fn, n, strategy):
-        roll = rollout.rollout(step_fn, n, observe=lambda s, sy: jnp.sum(s.velocity**2), every=1, gradient=strategy)
+        roll = rollout.rollout(step_fn, n, observe=lambda s, sy: jnp.sum(s.velocity**2), every=1, gradient=strategy,
+                               init_fn=init_fn)
 
         def loss(nu, x0, v0):
             state = dataclasses.replace(setup.state, position=x0, velocity=v0)
@@ -91,7 +106,7 @@ def main(argv=None):
         # the forward rollout a user runs: one flat scan (the checkpointed loss's nested scan is slower)
         fwd = jax.jit(loss_of(steppers["autodiff"], n, strategies["plain"])).lower(*inputs).compile()
         grads = {}
-        for adjoint, name in VARIANTS:
+        for adjoint, name in variants:
             key = f"{adjoint}_{name}"
             g = jax.jit(jax.grad(loss_of(steppers[adjoint], n, strategies[name]), argnums=(0, 1, 2)))
             grads[key] = g.lower(*inputs).compile()
@@ -101,14 +116,18 @@ def main(argv=None):
         row["forward_s"], ratios = paired_ratios(fwd, grads, inputs, args.repeats)
         for key, r in ratios.items():
             row[f"{key}_ratio"] = r
+            g = grads[key](*inputs)
+            row[f"{key}_finite"] = all(bool(jnp.all(jnp.isfinite(a))) for a in g)
         print(json.dumps(row))
         rows.append(row)
-    record = {"scene": f"taylor_green {side} x {side}, wcsph, float64", "device": str(jax.devices()[0]),
+    record = {"scene": f"taylor_green {side} x {side}, {args.method}, float64"
+                       + (", standard form, shifting 0.3, cfl 0.125, CG tol 1e-8" if args.method == "isph" else ""), "device": str(jax.devices()[0]),
               "jax": jax.__version__, "machine": platform.processor() or platform.machine(),
               "note": ("gradient time over the plain forward rollout's time, median of per-round ratios ("
                        f"{args.repeats} rounds); measured on a shared 2-core CPU machine"), "rows": rows}
     args.out.mkdir(parents=True, exist_ok=True)
-    stem = "bench_gradient" if args.side is None else f"bench_gradient_side{side}"
+    stem = ("bench_gradient" + ("" if args.method == "wcsph" else "_isph")
+            + ("" if args.side is None else f"_side{side}"))
     (args.out / f"{stem}.json").write_text(json.dumps(record, indent=1))
 
     import matplotlib
@@ -118,7 +137,7 @@ def main(argv=None):
 
     n = [r["steps"] for r in rows]
     fig, (a, b) = plt.subplots(1, 2, figsize=(10, 4))
-    for adjoint, name in VARIANTS:
+    for adjoint, name in variants:
         key, style = f"{adjoint}_{name}", ("o-" if adjoint == "autodiff" else "s--")
         a.plot(n, [r[f"{key}_ratio"] for r in rows], style, label=f"{name}, {adjoint} adjoint")
         b.loglog(n, [r[f"{key}_temp_mb"] for r in rows], style, label=f"{name}, {adjoint} adjoint")
@@ -131,7 +150,7 @@ def main(argv=None):
     a.legend()
     b.legend()
     fig.tight_layout()
-    a.set_title(f"Taylor-Green {side} x {side}, explicit, float64", fontsize=9)
+    a.set_title(f"Taylor-Green {side} x {side}, {args.method}, float64", fontsize=9)
     fig.savefig(args.out / f"{stem}.png", dpi=100)
     return 0
 
