@@ -171,14 +171,13 @@ def central_difference(neighbor: NeighborSearch, adjoint: str = "autodiff"):
 
         force, rho = (_symmetric_force((x, v, system), pairs) if adjoint == "symmetric"
                       else _force_value(x, v, system, pairs))
-        lag = kinetic_energy(v, particles) - potential_of_density(x, rho, system)
 
         fluid = particles.fluid[:, None]
         inv_m = 1.0 / particles.mass[:, None]
         v_new = jnp.where(fluid, v + dt * force * inv_m, v)
         x_new = system.space.shift(x, dt * jnp.where(fluid, v_new, 0.0))  # walls stay put (a lid is a belt)
 
-        potential = kinetic_energy(v, particles) - lag
+        potential = potential_of_density(x, rho, system)
         energy = kinetic_energy(0.5 * (v + v_new), particles) + potential
         p = pressure(rho, system)
         new_state = State(position=x_new, velocity=v_new, pressure=p,
