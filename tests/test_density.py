@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from vsph_jax import boundaries
-from vsph_jax.density import density_rate, summation_density
+from vsph_jax.density import density_jacobian, density_rate, pair_geometry, summation_density
 from vsph_jax.kernels import CubicSpline, WendlandC2
 from vsph_jax.neighbors import make_space, neighbor_search, pairs_of
 
@@ -84,3 +84,41 @@ def test_pairs_beyond_support_are_masked():
     tight = summation_density(pos, m, pairs_of(neighbor_search(space, 0.1, 0.0).allocate(pos)), space, k, h)
     loose = summation_density(pos, m, pairs_of(neighbor_search(space, 0.1, 0.2).allocate(pos)), space, k, h)
     np.testing.assert_allclose(np.asarray(loose), np.asarray(tight), rtol=1e-14)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("fmt", ["dense", "sparse"])
+def test_density_jacobian_equals_autodiff(dim, fmt):
+    """The per-pair Jacobian's G w and G^T u (gathers over the symmetric list) equal jax.jvp and
+    jax.vjp of the summation density, with and without a mask of pairs that count, on a box
+    periodic along x and bounded elsewhere, with unequal masses and a skin (pairs beyond 2h)."""
+    rng = np.random.default_rng(5)
+    n, L = 150 if dim == 2 else 200, 1.0
+    pos = jnp.asarray(rng.uniform(0, L, size=(n, dim)))
+    w = jnp.asarray(rng.normal(size=(n, dim)))
+    u = jnp.asarray(rng.normal(size=n))
+    mass = jnp.asarray(rng.uniform(0.5, 1.5, size=n))
+    fluid = jnp.asarray(rng.uniform(size=n) < 0.6)
+    h = jnp.asarray(0.12 if dim == 2 else 0.18)
+    kernel = CubicSpline(dim=dim)
+    space = make_space([0.0] * dim, [L] * dim, [True] + [False] * (dim - 1), margin=0.5)
+    pairs = pairs_of(neighbor_search(space, 2 * float(h), 0.05, format=fmt).allocate(pos))
+    geom = pair_geometry(pos, pairs, space, kernel, h)
+    live = pairs.of_i(fluid) | pairs.of_j(fluid)
+
+    def rho_fn(x, frozen):
+        g = pair_geometry(x, pairs, space, kernel, h)
+        wgt = jnp.where(g.mask, kernel(g.r, h), 0.0)
+        wgt = jnp.where(live, wgt, jax.lax.stop_gradient(wgt)) if frozen else wgt
+        return mass * kernel(jnp.zeros(()), h) + pairs.sum_over_j(wgt * pairs.of_j(mass))
+
+    for frozen in (False, True):
+        jac = density_jacobian(geom, mass, kernel, h, live=live if frozen else None)
+        rho, vjp = jax.vjp(lambda x: rho_fn(x, frozen), pos)
+        gw = jax.jvp(lambda x: rho_fn(x, frozen), (pos,), (w,))[1]
+        (gtu,) = vjp(u)
+        np.testing.assert_allclose(np.asarray(jac.jvp(w)), np.asarray(gw), rtol=0,
+                                   atol=1e-12 * float(jnp.abs(gw).max()))
+        np.testing.assert_allclose(np.asarray(jac.vjp(u)), np.asarray(gtu), rtol=0,
+                                   atol=1e-12 * float(jnp.abs(gtu).max()))
+    assert float(jnp.abs(gtu).max()) > 0 and bool(jnp.any(~live & geom.mask))  # the mask removed some pairs

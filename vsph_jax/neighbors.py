@@ -176,6 +176,21 @@ class Pairs(eqx.Module):
             return jnp.sum(values, axis=1)
         return jax.ops.segment_sum(values, self.i, num_segments=self.n)
 
+    def dot_j(self, block: jax.Array, a: jax.Array) -> jax.Array:
+        """sum_j block_ij . a_j for per-pair vectors ``block`` (..., d) and per-particle ``a`` (N, d).
+
+        Dense: one contraction (``einsum``), which XLA on this CPU runs 2-4 times faster than
+        the same product written as a multiply and a row sum (see DensityJacobian)."""
+        if self.dense:
+            return jnp.einsum("nkd,nkd->n", block, a[self.j])
+        return jax.ops.segment_sum(jnp.sum(block * a[self.j], axis=-1), self.i, num_segments=self.n)
+
+    def scale_j(self, block: jax.Array, u: jax.Array) -> jax.Array:
+        """sum_j block_ij u_j for per-pair vectors ``block`` (..., d) and per-particle ``u`` (N,)."""
+        if self.dense:
+            return jnp.einsum("nkd,nk->nd", block, u[self.j])
+        return jax.ops.segment_sum(block * u[self.j][:, None], self.i, num_segments=self.n)
+
 
 def pairs_of(nbrs: NeighborList) -> Pairs:
     """Candidate pairs of a jax-md neighbour list, padding masked out."""

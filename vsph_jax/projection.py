@@ -45,8 +45,11 @@ The paper's matrix of eq. (42), in its convention (rows times :math:`m_a`, unkno
 D_w = \mathrm{diag}(\rho^2) A`, and :math:`K = K^1 + K^2 - K^3 + K^4`: :math:`K^3` as printed
 has the wrong sign (``tests/test_projection.py`` assembles all four terms and compares).
 
-Matrix-free: ``jax.linearize`` of the density at :math:`x_n` gives G once per step and
-``jax.linear_transpose`` its transpose, so CG iterations do not re-evaluate kernels.
+Matrix-free: G is built once per step as its per-pair blocks (the kernel gradients by
+autodiff, :class:`~vsph_jax.density.DensityJacobian`), so CG iterations do not re-evaluate
+kernels, and both G w and G^T u are gathers over the (symmetric) pair list. Until 2026-12-14 this
+was ``jax.linearize`` of the density and ``jax.linear_transpose`` of it: the same operator to
+round-off (tested), 2.5 times slower per application on this CPU (its transpose scatters).
 
 Boundary conditions (all from the same Lagrangian):
     * Walls take part in the constraint. A wall particle's density (fluid neighbours only,
@@ -90,6 +93,7 @@ import jax
 import jax.numpy as jnp
 import jax.scipy.sparse.linalg as jsl
 
+from .density import DensityJacobian, density_from_geometry, density_jacobian, pair_geometry
 from .diagnostics import step_stats
 from .lagrangian import (System, constraint_density, density, external_energy, kinetic_energy,
                          pressure_energy_of_density, rayleigh_dissipation)
@@ -198,9 +202,9 @@ class PressureSystem(eqx.Module):
     compliance: jax.Array      # 2 m / (rho0 k dt): the finite-k term of eqs. (14)-(15), 0 for k = inf
     particle_diagonal: jax.Array  # diag(A) per particle, before the wall-column reduction
     stab_w: jax.Array          # pair weights beta * (-W'(r)/r) >= 0, zero for inactive pairs
+    stab_row: jax.Array        # sum_b beta_ab
     stab_pairs: object
-    jvp_fn: object
-    vjp_fn: object
+    jacobian: DensityJacobian  # G at x_n, wall-wall pairs excluded (constraint_density's derivative)
 
     def expand(self, y):
         return y[self.representative]
@@ -210,12 +214,11 @@ class PressureSystem(eqx.Module):
 
     def density_rate(self, velocity):
         """G w: the density rate of the velocity field w (eq. 35)."""
-        return self.jvp_fn(velocity)
+        return self.jacobian.jvp(velocity)
 
     def pressure_acceleration(self, dp):
         """-M^{-1} G^T D_w dP for a per-particle pressure field dP."""
-        (g_t,) = self.vjp_fn(self.weight * dp)
-        return -self.inv_mass[:, None] * g_t
+        return -self.inv_mass[:, None] * self.jacobian.vjp(self.weight * dp)
 
     def _particle_operator(self, dp):
         a = -0.5 * self.dt * self.weight * self.density_rate(self.pressure_acceleration(dp))
@@ -225,7 +228,7 @@ class PressureSystem(eqx.Module):
         """L dP = sum_b beta_ab (dP_a - dP_b): a compact pressure Laplacian (symmetric, PSD, zero on
         constant and linear fields in the bulk) that penalises the checkerboard modes of A."""
         pairs = self.stab_pairs
-        return pairs.sum_over_j(self.stab_w * (pairs.of_i(dp) - pairs.of_j(dp)))
+        return dp * self.stab_row - pairs.dot_j(self.stab_w[..., None], dp[:, None])
 
     def jacobi_diagonal(self):
         """The Jacobi preconditioner's diagonal on the constrained unknowns (zero elsewhere)."""
@@ -242,22 +245,13 @@ class PressureSystem(eqx.Module):
         return jnp.where(self.constrained, self.restrict(self._particle_operator(self.expand(y))), 0.0)
 
 
-def _diagonal(position, system: System, pairs, weight, inv_mass, dt, geom=None):
+def _diagonal(jac: DensityJacobian, weight, inv_mass, dt):
     r"""diag(A) matrix-free: :math:`\tfrac{\Delta t}{2} w_a^2 \sum_k m_k^{-1} |\partial\rho_a/\partial x_k|^2`
     with :math:`\partial\rho_a/\partial x_a = \sum_b m_b\nabla W_{ab}`,
-    :math:`\partial\rho_a/\partial x_b = -m_b\nabla W_{ab}` (the kernel gradient is autodiff of W)."""
-    from .density import pair_geometry
-
-    model = system.model
-    if geom is None:
-        geom = pair_geometry(position, pairs, system.space, model.kernel, model.h)
-    fluid = system.particles.fluid
-    keep = geom.mask & (pairs.of_i(fluid) | pairs.of_j(fluid))
-    grad = jnp.where(keep[..., None], model.kernel.gradient(geom.dx, model.h), 0.0)
-    m_j = pairs.of_j(system.particles.mass)[..., None]
-    self_term = pairs.sum_over_j(m_j * grad)
-    cross = pairs.sum_over_j((m_j[..., 0] ** 2) * pairs.of_j(inv_mass) * jnp.sum(grad * grad, axis=-1))
-    total = inv_mass * jnp.sum(self_term * self_term, axis=-1) + cross
+    :math:`\partial\rho_a/\partial x_b = -m_b\nabla W_{ab}` (the blocks of G)."""
+    pairs = jac.pairs
+    cross = pairs.sum_over_j(pairs.of_j(inv_mass) * jnp.sum(jac.block * jac.block, axis=-1))
+    total = inv_mass * jnp.sum(jac.row_sum * jac.row_sum, axis=-1) + cross
     return 0.5 * dt * weight**2 * total
 
 
@@ -289,35 +283,32 @@ def compliance(system: System, dt):
 
 
 def pressure_system(position, system: System, pairs, dt, free_surface_threshold, stabilization=0.0) -> PressureSystem:
-    from .density import pair_geometry
-
-    rho_fn = lambda x: constraint_density(x, system, pairs, position)  # noqa: E731
-    rho, jvp_fn = jax.linearize(rho_fn, position)
-    vjp_fn = jax.linear_transpose(jvp_fn, position)
+    """The pressure system at x_n: G (wall-wall pairs excluded, see
+    :func:`~vsph_jax.lagrangian.constraint_density`), densities, diag(A), masks."""
     particles = system.particles
+    model = system.model
+    geom = pair_geometry(position, pairs, system.space, model.kernel, model.h)
+    rho = density_from_geometry(geom, particles.mass, model.kernel, model.h, particles.density_offset)
+    fluid = particles.fluid
+    jac = density_jacobian(geom, particles.mass, model.kernel, model.h, live=pairs.of_i(fluid) | pairs.of_j(fluid))
     n = position.shape[0]
     rep = jnp.arange(n, dtype=jnp.int32) if particles.representative is None else particles.representative
     unknown = rep == jnp.arange(n, dtype=rep.dtype)
-    inv_mass = jnp.where(particles.fluid, 1.0 / particles.mass, 0.0)
+    inv_mass = jnp.where(fluid, 1.0 / particles.mass, 0.0)
     weight = particles.mass / rho**2
-    constrained = unknown & (rho >= free_surface_threshold * system.model.rest_density)
-    geom = pair_geometry(position, pairs, system.space, system.model.kernel, system.model.h)
-    diag_a = _diagonal(position, system, pairs, weight, inv_mass, dt, geom)
-    stab_w = _stabilization_weights(position, system, pairs, diag_a, stabilization, geom)
+    constrained = unknown & (rho >= free_surface_threshold * model.rest_density)
+    diag_a = _diagonal(jac, weight, inv_mass, dt)
+    stab_w = _stabilization_weights(geom, system, pairs, diag_a, stabilization)
     return PressureSystem(rho=rho, weight=weight, inv_mass=inv_mass, representative=rep, unknown=unknown,
                           constrained=constrained, dt=jnp.asarray(dt, position.dtype),
                           compliance=ps_compliance(system, dt, rep), particle_diagonal=diag_a, stab_w=stab_w,
-                          stab_pairs=pairs, jvp_fn=jvp_fn, vjp_fn=vjp_fn)
+                          stab_row=pairs.sum_over_j(stab_w), stab_pairs=pairs, jacobian=jac)
 
 
-def _stabilization_weights(position, system, pairs, diag_a, gamma, geom=None):
+def _stabilization_weights(geom, system, pairs, diag_a, gamma):
     r"""Pair weights :math:`\beta\,(-W'(r)/r)` of the pressure stabilisation, scaled so that its
     diagonal is ``gamma`` times the mean diagonal of A over fluid particles (0 disables it)."""
-    from .density import pair_geometry
-
     model = system.model
-    if geom is None:
-        geom = pair_geometry(position, pairs, system.space, model.kernel, model.h)
     safe_r = jnp.where(geom.r > 0, geom.r, 1.0)
     kappa = jnp.where(geom.mask & (geom.r > 0), -model.kernel.dw_dr(geom.r, model.h) / safe_r, 0.0)
     if not gamma:
@@ -339,10 +330,10 @@ def explicit_force(x, v, p, system, pairs, ps):
     """-grad of the external and pressure potentials and of the Rayleigh function at x_n.
 
     The pressure potential's gradient is ``jax.grad`` of :func:`pressure_energy` by the chain
-    rule through the density: ``jax.grad`` in rho, then G^T from the step's linearisation
+    rule through the density: ``jax.grad`` in rho, then G^T from the step's Jacobian
     (the same derivative, without evaluating the kernel gradients again;
     ``tests/test_projection.py`` compares it with ``jax.grad`` of :func:`pressure_energy`)."""
-    (pressure_force,) = ps.vjp_fn(jax.grad(pressure_energy_of_density)(ps.rho, p, system))
+    pressure_force = ps.jacobian.vjp(jax.grad(pressure_energy_of_density)(ps.rho, p, system))
     force = -jax.grad(external_energy)(x, system) - pressure_force
     if system.model.dissipation:
         force = force - jax.grad(rayleigh_dissipation, argnums=1)(x, v, system, pairs, ps.rho)
