@@ -795,11 +795,14 @@ def peers(args) -> dict:
     t_end = 0.2 if args.small else 1.0
     work = Path(args.work)
     results = {"splishsplash": [], "pysph": [], "vsph_jax": []}
-    # vsph_jax: the projection at SPlisHSPlasH's geometry (dam_break_splishsplash), default and doubled dt
-    for f in ([1.0] if args.small else [1.0, 2.0]):
-        r = run_case("dam_break_splishsplash", "isph", None, f, t_end, args.dtype)
-        results["vsph_jax"].append(_strip(r) | {"front": [{"time": x["time"], "front": x["front"]} for x in r["frames"]]})
-        _say(r)
+    # vsph_jax: the projection at SPlisHSPlasH's geometry (dam_break_splishsplash), the paper's form and the
+    # standard form, default and doubled dt
+    for over in ([None] if args.small else [None, STANDARD]):
+        for f in ([1.0] if args.small else [1.0, 2.0]):
+            r = run_case("dam_break_splishsplash", "isph", None, f, t_end, args.dtype, overrides=over)
+            results["vsph_jax"].append(_strip(r) | {"front": [{"time": x["time"], "front": x["front"]}
+                                                              for x in r["frames"]]})
+            _say(r)
     for method_id, max_dt in ((4, 0.005), (3, 0.001)):
         r = _splishsplash(method_id, max_dt, work / f"splash_{method_id}", t_end)
         if r is None:
@@ -822,7 +825,11 @@ def peers(args) -> dict:
             results["pysph"].append(r)
             print({k: r[k] for k in ("example", "wall_time_s", "returncode")}, flush=True)
         for method in args.methods:
-            for over in variants(method, "taylor_green"):
+            # the projection's Taylor-Green runs: the paper's form, and the standard form with shifting at half
+            # the default step (what validate_taylor_green_shifting_isph.json records)
+            tgv = [None, STANDARD | {"shifting": "0.3", "perturbation": "0.001", "cfl": "0.125"}] \
+                if method == "isph" else variants(method, "taylor_green")
+            for over in tgv:
                 r = run_case("taylor_green", method, 50, 1.0, 2.0, args.dtype, overrides=over)
                 e = tgv_error_at(r, 2.0)
                 results["vsph_jax"].append(_strip(r) | {"error_at_2": e, "max_speed_error_max": max(
@@ -839,7 +846,8 @@ def _plot_peers(report, path):
     for r in report["results"]["vsph_jax"]:
         if r["case"] == "dam_break_splishsplash" and r.get("front"):
             ax.plot([p["time"] for p in r["front"]], [p["front"] for p in r["front"]],
-                    label=f"vsph_jax isph dt x{r['factor']:g} ({r['wall_time_s']:.0f} s)")
+                    label=f"vsph_jax {r['label']} dt x{r['factor']:g} ({r['wall_time_s']:.0f} s"
+                          + (f", fails t = {r['failure']['time']:.2f})" if r.get("failure") else ")"))
     for r in report["results"]["splishsplash"]:
         if r["front"]:
             ax.plot([p["time"] for p in r["front"]], [p["front"] for p in r["front"]], "o--",

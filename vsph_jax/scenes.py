@@ -466,11 +466,14 @@ def _hydrostatic_compression(scene: Scene, pos: np.ndarray, top: float) -> np.nd
     return out
 
 
-def fluid_lattice(scene: Scene) -> np.ndarray:
+def fluid_lattice(scene: Scene, compress: bool | None = None) -> np.ndarray:
+    """The fluid blocks' lattice; ``compress`` (default ``scene.hydrostatic_start``) applies
+    :func:`_hydrostatic_compression`."""
+    compress = scene.hydrostatic_start if compress is None else compress
     blocks = []
     for lo, hi in scene.fluid_blocks:
         pts = boundaries.lattice(lo, hi, scene.dx)
-        if scene.hydrostatic_start:
+        if compress:
             pts = _hydrostatic_compression(scene, pts, hi[-1])
         blocks.append(pts)
     if not blocks:
@@ -577,7 +580,12 @@ def build(scene: Scene, dtype=jnp.float32, method: str = "wcsph") -> Setup:
     advective, viscous and body-force limits (no acoustic limit: the pressure is implicit).
     """
     kernel = make_kernel(scene)
-    fluid = fluid_lattice(scene)
+    # an incompressible projection starts at rest density: its hydrostatic pressure comes from the
+    # starting solve (projection's init_fn), and a compressed lattice would be a density error, which the
+    # standard form's density feedback removes within one step (on SPlisHSPlasH's dam break, 0.5 % at the
+    # bottom: the front jumped from 0.97 to 1.06 m by t = 0.05 s)
+    incompressible = method == "isph" and not scene.compressible_projection
+    fluid = fluid_lattice(scene, compress=scene.hydrostatic_start and not incompressible)
     if fluid.shape[0] == 0:
         _fail(scene.name, "fluid_blocks", scene.fluid_blocks, "the scene has no fluid particles")
     if scene.perturbation > 0:
