@@ -37,6 +37,7 @@ throughput quotes medians over repeats; the peer comparison runs each code in tu
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -92,7 +93,6 @@ def run_case(case: str, method: str, resolution, factor: float, t_end: float, dt
              energy_tolerance: float | None = ENERGY_TOLERANCE, overrides: dict | None = None,
              projection_options: dict | None = None) -> dict:
     """One run; returns its figures (failures included). ``resolution``: particles per unit length."""
-    import dataclasses
 
     import jax.numpy as jnp
 
@@ -628,19 +628,23 @@ def profile(args) -> dict:
                 ps.apply, jnp.where(ps.constrained, b, 0.0), ps.jacobi_diagonal(), b.shape[0], scale)
             return y, info.residual
 
-        def one_apply(x, nb):
+        def one_apply(x, nb):  # 20 applications, so that the build's time (subtracted) does not drown one
             ps = ps_of(x, nb)
-            return ps.apply(ps.rho)
+            return jax.lax.fori_loop(0, 20, lambda i, y: ps.rho + 1e-3 * ps.apply(y), ps.rho)
 
         build = timed(system_build, x, nbrs)
         parts = {
             "neighbour update": timed(lambda x, nb: search.update(x, nb).idx, x, nbrs),
+            # the same update when the list must be rebuilt (its reference positions moved beyond skin / 2):
+            # every other step of this run from t ~ 0.3 s, where the fastest particles move ~ skin / 2 per step
+            "neighbour rebuild": timed(lambda x, nb: search.update(x, nb).idx, x, dataclasses.replace(
+                nbrs, reference_position=nbrs.reference_position + setup.skin)),
             "pressure system (density, linearisation, Jacobi diagonal, stabilisation)": build,
             "predictor forces (gravity, pressure by G^T, Rayleigh viscosity)":
                 timed(lambda x, nb: rhs_of(ps_of(x, nb), x, nb), x, nbrs) - build,
             "of which Rayleigh viscosity": timed(lambda x, nb: jax.grad(rayleigh_dissipation, argnums=1)(
                 x, v, system, pairs_of(nb), ps_of(x, nb).rho), x, nbrs) - timed(lambda x, nb: ps_of(x, nb).rho, x, nbrs),
-            "one operator application": timed(one_apply, x, nbrs) - build,
+            "one operator application": (timed(one_apply, x, nbrs) - build) / 20,
             "CG solve": timed(with_cg, x, nbrs) - timed(lambda x, nb: rhs_of(ps_of(x, nb), x, nb), x, nbrs),
             "whole step": timed(lambda s, nb: step(s, nb, system, dt)[0].position, state, nbrs),
         }
