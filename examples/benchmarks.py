@@ -639,7 +639,7 @@ def profile(args) -> dict:
             # every other step of this run from t ~ 0.3 s, where the fastest particles move ~ skin / 2 per step
             "neighbour rebuild": timed(lambda x, nb: search.update(x, nb).idx, x, dataclasses.replace(
                 nbrs, reference_position=nbrs.reference_position + setup.skin)),
-            "pressure system (density, linearisation, Jacobi diagonal, stabilisation)": build,
+            "pressure system (density, Jacobian blocks, Jacobi diagonal, stabilisation)": build,
             "predictor forces (gravity, pressure by G^T, Rayleigh viscosity)":
                 timed(lambda x, nb: rhs_of(ps_of(x, nb), x, nb), x, nbrs) - build,
             "of which Rayleigh viscosity": timed(lambda x, nb: jax.grad(rayleigh_dissipation, argnums=1)(
