@@ -49,7 +49,8 @@ Matrix-free: G is built once per step as its per-pair blocks (the kernel gradien
 autodiff, :class:`~vsph_jax.density.DensityJacobian`), so CG iterations do not re-evaluate
 kernels, and both G w and G^T u are gathers over the (symmetric) pair list. Until 2026-12-14 this
 was ``jax.linearize`` of the density and ``jax.linear_transpose`` of it: the same operator to
-round-off (tested), 2.5 times slower per application on this CPU (its transpose scatters).
+round-off (tested), about three times slower per application on this CPU (3.7 against 1.1-1.3 ms at
+6,519 particles: its tangent re-ran the kernel chain and its transpose scattered).
 
 Boundary conditions (all from the same Lagrangian):
     * Walls take part in the constraint. A wall particle's density (fluid neighbours only,
