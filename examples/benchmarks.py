@@ -58,6 +58,7 @@ ENERGY_TOLERANCE = 0.05
 #: the explicit scheme's Taylor-Green remedy (vsph_jax.shifting): constant-D shifting and a 0.001 dx jitter
 SHIFTING = {"shifting": "0.1", "perturbation": "0.001"}
 STANDARD = {"projection": "standard"}
+STANDARD_TGV = STANDARD | {"shifting": "0.3", "perturbation": "0.001", "cfl": "0.125"}
 
 
 def variants(method: str, case: str):
@@ -218,7 +219,11 @@ def chart(args) -> dict:
         tgv_res, dam_res, factors, t_tgv, t_dam = [20, 30, 50], [10, 20, 30], [0.5, 1.0, 2.0, 4.0], 1.0, 0.6
     runs = []
     for method in args.methods:
-        for over in variants(method, "taylor_green"):
+        # the projection: the paper's form and, as its own curve, the standard form (with shifting on Taylor-Green,
+        # at half the default step: the setting that runs there, see validate_taylor_green_shifting_isph.json)
+        tgv_variants = [None, STANDARD_TGV] if method == "isph" else variants(method, "taylor_green")
+        dam_variants = [None, STANDARD] if method == "isph" else [None]
+        for over in tgv_variants:
             for n in tgv_res:
                 for f in factors:
                     r = run_case("taylor_green", method, n, f, t_tgv, args.dtype, overrides=over)
@@ -226,24 +231,25 @@ def chart(args) -> dict:
                     r["error"] = None if err is None else {"max_speed": err[0], "l2": err[1]}
                     runs.append(r)
                     _say(r, "" if err is None else f"speed err {err[0]:.3g}, L2 {err[1]:.3g}")
-        dam = []
-        for n in dam_res:
-            for f in factors:
-                r = run_case("dam_break", method, n, f, t_dam, args.dtype)
-                dam.append(r)
-                _say(r)
-        ok = [r for r in dam if r["failure"] is None]
-        ref = None
-        if ok:
-            finest = max(r["resolution"] for r in ok)
-            ref = min((r for r in ok if r["resolution"] == finest), key=lambda r: r["factor"])
-        for r in dam:
-            r["reference"] = r is ref
-            r["error"] = None if (r is ref or ref is None or r["failure"]) else {
-                "front": dam_error(r, ref, "front"), "height": dam_error(r, ref, "height"),
-                "reference": {"resolution": ref["resolution"], "factor": ref["factor"]}}
-            r["front_vs_martin_moyce"] = dam_error_vs_martin_moyce(r)
-        runs.extend(dam)
+        for over in dam_variants:  # each variant's errors are against its own finest run
+            dam = []
+            for n in dam_res:
+                for f in factors:
+                    r = run_case("dam_break", method, n, f, t_dam, args.dtype, overrides=over)
+                    dam.append(r)
+                    _say(r)
+            ok = [r for r in dam if r["failure"] is None]
+            ref = None
+            if ok:
+                finest = max(r["resolution"] for r in ok)
+                ref = min((r for r in ok if r["resolution"] == finest), key=lambda r: r["factor"])
+            for r in dam:
+                r["reference"] = r is ref
+                r["error"] = None if (r is ref or ref is None or r["failure"]) else {
+                    "front": dam_error(r, ref, "front"), "height": dam_error(r, ref, "height"),
+                    "reference": {"resolution": ref["resolution"], "factor": ref["factor"]}}
+                r["front_vs_martin_moyce"] = dam_error_vs_martin_moyce(r)
+            runs.extend(dam)
     # each method's dam-break errors are against its own finest run, so merged methods do not mix
     runs = _kept_runs(args, "bench_chart.json", {"taylor_green": t_tgv, "dam_break": t_dam}) + runs
     return finish_chart(runs, args, t_tgv, t_dam)
@@ -290,7 +296,8 @@ def _plot_chart(report, path, panels):
     plt = _pyplot()
     names = list(panels)
     fig, axes = plt.subplots(1, len(names), figsize=(4.2 * len(names), 4))
-    colors = {"wcsph": "tab:blue", "wcsph + shifting": "tab:green", "isph": "tab:red"}
+    colors = {"wcsph": "tab:blue", "wcsph + shifting": "tab:green", "isph": "tab:red", "isph standard": "tab:orange",
+              "isph + shifting standard": "tab:purple"}
     for ax, name in zip(axes, names):
         case, get = panels[name]
         for method in colors:
@@ -831,8 +838,7 @@ def peers(args) -> dict:
         for method in args.methods:
             # the projection's Taylor-Green runs: the paper's form, and the standard form with shifting at half
             # the default step (what validate_taylor_green_shifting_isph.json records)
-            tgv = [None, STANDARD | {"shifting": "0.3", "perturbation": "0.001", "cfl": "0.125"}] \
-                if method == "isph" else variants(method, "taylor_green")
+            tgv = [None, STANDARD_TGV] if method == "isph" else variants(method, "taylor_green")
             for over in tgv:
                 r = run_case("taylor_green", method, 50, 1.0, 2.0, args.dtype, overrides=over)
                 e = tgv_error_at(r, 2.0)
