@@ -62,10 +62,12 @@ STANDARD_TGV = STANDARD | {"shifting": "0.3", "perturbation": "0.001", "cfl": "0
 
 
 def variants(method: str, case: str):
-    """Scene overrides to run: plain, and for the explicit Taylor-Green vortex also with shifting
-    (the stored runs predate shifting in the projection; its Taylor-Green runs are in
-    validate_taylor_green_shifting_isph.json)."""
-    return [None, SHIFTING] if (method == "wcsph" and case == "taylor_green") else [None]
+    """Scene overrides to run (chart, peers), each its own curve: plain; for the explicit Taylor-Green vortex
+    also with shifting; for the projection also its standard form (Scene.projection), on Taylor-Green with
+    shifting at half the default step, the setting that runs there (validate_taylor_green_shifting_isph.json)."""
+    if method == "wcsph":
+        return [None, SHIFTING] if case == "taylor_green" else [None]
+    return [None, STANDARD_TGV if case == "taylor_green" else STANDARD]
 
 
 # ----------------------------------------------------------------------------------------------- runs
@@ -219,11 +221,7 @@ def chart(args) -> dict:
         tgv_res, dam_res, factors, t_tgv, t_dam = [20, 30, 50], [10, 20, 30], [0.5, 1.0, 2.0, 4.0], 1.0, 0.6
     runs = []
     for method in args.methods:
-        # the projection: the paper's form and, as its own curve, the standard form (with shifting on Taylor-Green,
-        # at half the default step: the setting that runs there, see validate_taylor_green_shifting_isph.json)
-        tgv_variants = [None, STANDARD_TGV] if method == "isph" else variants(method, "taylor_green")
-        dam_variants = [None, STANDARD] if method == "isph" else [None]
-        for over in tgv_variants:
+        for over in variants(method, "taylor_green"):
             for n in tgv_res:
                 for f in factors:
                     r = run_case("taylor_green", method, n, f, t_tgv, args.dtype, overrides=over)
@@ -231,7 +229,7 @@ def chart(args) -> dict:
                     r["error"] = None if err is None else {"max_speed": err[0], "l2": err[1]}
                     runs.append(r)
                     _say(r, "" if err is None else f"speed err {err[0]:.3g}, L2 {err[1]:.3g}")
-        for over in dam_variants:  # each variant's errors are against its own finest run
+        for over in variants(method, "dam_break"):  # each variant's errors are against its own finest run
             dam = []
             for n in dam_res:
                 for f in factors:
@@ -330,9 +328,9 @@ def stability(args) -> dict:
     runs = []
     for method in args.methods:
         for case, res, t_end in (("dam_break", dam_res, t_dam), ("taylor_green", tgv_res, t_tgv)):
-            # the projection's standard form (Scene.projection) on the dam break, beside the paper's
-            extra = [STANDARD] if (method == "isph" and case == "dam_break") else []
-            for over in variants(method, case) + extra:
+            # the projection's standard form with shifting is not in the Taylor-Green rows (not run to t = 10 yet)
+            overs = [None] if (method == "isph" and case == "taylor_green") else variants(method, case)
+            for over in overs:
                 for n in res:
                     for f in factors:
                         if case == "taylor_green" and f < 1 and not args.small:
@@ -808,7 +806,7 @@ def peers(args) -> dict:
     results = {"splishsplash": [], "pysph": [], "vsph_jax": []}
     # vsph_jax: the projection at SPlisHSPlasH's geometry (dam_break_splishsplash), the paper's form and the
     # standard form, default and doubled dt
-    for over in ([None] if args.small else [None, STANDARD]):
+    for over in variants("isph", "dam_break")[:1 if args.small else None]:
         for f in ([1.0] if args.small else [1.0, 2.0]):
             r = run_case("dam_break_splishsplash", "isph", None, f, t_end, args.dtype, overrides=over)
             results["vsph_jax"].append(_strip(r) | {"front": [{"time": x["time"], "front": x["front"]}
@@ -836,10 +834,7 @@ def peers(args) -> dict:
             results["pysph"].append(r)
             print({k: r[k] for k in ("example", "wall_time_s", "returncode")}, flush=True)
         for method in args.methods:
-            # the projection's Taylor-Green runs: the paper's form, and the standard form with shifting at half
-            # the default step (what validate_taylor_green_shifting_isph.json records)
-            tgv = [None, STANDARD_TGV] if method == "isph" else variants(method, "taylor_green")
-            for over in tgv:
+            for over in variants(method, "taylor_green"):
                 r = run_case("taylor_green", method, 50, 1.0, 2.0, args.dtype, overrides=over)
                 e = tgv_error_at(r, 2.0)
                 results["vsph_jax"].append(_strip(r) | {"error_at_2": e, "max_speed_error_max": max(

@@ -85,6 +85,7 @@ __all__ = [
     "rayleigh_dissipation",
     "pressure",
     "density",
+    "fluid_pairs",
     "constraint_density",
     "pressure_energy",
     "pressure_energy_of_density",
@@ -308,6 +309,12 @@ def density(position, system: System, pairs: Pairs) -> jax.Array:
                                  system.particles.density_offset)
 
 
+def fluid_pairs(pairs: Pairs, particles: Particles) -> jax.Array:
+    """Per pair: at least one particle is fluid (the pairs whose kernel depends on a degree of freedom;
+    the projection's density Jacobian keeps exactly these, as :func:`constraint_density` does)."""
+    return pairs.of_i(particles.fluid) | pairs.of_j(particles.fluid)
+
+
 def constraint_density(position, system: System, pairs: Pairs, frozen_position=None) -> jax.Array:
     """Summation density whose derivatives ignore wall-wall pairs (the projection's density).
 
@@ -325,8 +332,7 @@ def constraint_density(position, system: System, pairs: Pairs, frozen_position=N
     """
     model = system.model
     geom = pair_geometry(position, pairs, system.space, model.kernel, model.h)
-    fluid = system.particles.fluid
-    wall_wall = ~(pairs.of_i(fluid) | pairs.of_j(fluid))
+    wall_wall = ~fluid_pairs(pairs, system.particles)
     w = jnp.where(geom.mask, model.kernel(geom.r, model.h), 0.0)
     if frozen_position is None:
         w_ww = jax.lax.stop_gradient(w)

@@ -96,7 +96,7 @@ import jax.scipy.sparse.linalg as jsl
 
 from .density import DensityJacobian, density_from_geometry, density_jacobian, pair_geometry
 from .diagnostics import step_stats
-from .lagrangian import (System, constraint_density, density, external_energy, kinetic_energy,
+from .lagrangian import (System, constraint_density, density, external_energy, fluid_pairs, kinetic_energy,
                          pressure_energy_of_density, rayleigh_dissipation)
 from .neighbors import NeighborList, NeighborSearch, did_overflow, pairs_of
 from .particles import State
@@ -204,7 +204,6 @@ class PressureSystem(eqx.Module):
     particle_diagonal: jax.Array  # diag(A) per particle, before the wall-column reduction
     stab_w: jax.Array          # pair weights beta * (-W'(r)/r) >= 0, zero for inactive pairs
     stab_row: jax.Array        # sum_b beta_ab
-    stab_pairs: object
     jacobian: DensityJacobian  # G at x_n, wall-wall pairs excluded (constraint_density's derivative)
 
     def expand(self, y):
@@ -228,8 +227,7 @@ class PressureSystem(eqx.Module):
     def stabilization(self, dp):
         """L dP = sum_b beta_ab (dP_a - dP_b): a compact pressure Laplacian (symmetric, PSD, zero on
         constant and linear fields in the bulk) that penalises the checkerboard modes of A."""
-        pairs = self.stab_pairs
-        return dp * self.stab_row - pairs.dot_j(self.stab_w[..., None], dp[:, None])
+        return dp * self.stab_row - self.jacobian.pairs.dot_j(self.stab_w[..., None], dp[:, None])
 
     def jacobi_diagonal(self):
         """The Jacobi preconditioner's diagonal on the constrained unknowns (zero elsewhere)."""
@@ -291,7 +289,7 @@ def pressure_system(position, system: System, pairs, dt, free_surface_threshold,
     geom = pair_geometry(position, pairs, system.space, model.kernel, model.h)
     rho = density_from_geometry(geom, particles.mass, model.kernel, model.h, particles.density_offset)
     fluid = particles.fluid
-    jac = density_jacobian(geom, particles.mass, model.kernel, model.h, live=pairs.of_i(fluid) | pairs.of_j(fluid))
+    jac = density_jacobian(geom, particles.mass, model.kernel, model.h, live=fluid_pairs(pairs, particles))
     n = position.shape[0]
     rep = jnp.arange(n, dtype=jnp.int32) if particles.representative is None else particles.representative
     unknown = rep == jnp.arange(n, dtype=rep.dtype)
@@ -303,7 +301,7 @@ def pressure_system(position, system: System, pairs, dt, free_surface_threshold,
     return PressureSystem(rho=rho, weight=weight, inv_mass=inv_mass, representative=rep, unknown=unknown,
                           constrained=constrained, dt=jnp.asarray(dt, position.dtype),
                           compliance=ps_compliance(system, dt, rep), particle_diagonal=diag_a, stab_w=stab_w,
-                          stab_row=pairs.sum_over_j(stab_w), stab_pairs=pairs, jacobian=jac)
+                          stab_row=pairs.sum_over_j(stab_w), jacobian=jac)
 
 
 def _stabilization_weights(geom, system, pairs, diag_a, gamma):

@@ -466,10 +466,8 @@ def _hydrostatic_compression(scene: Scene, pos: np.ndarray, top: float) -> np.nd
     return out
 
 
-def fluid_lattice(scene: Scene, compress: bool | None = None) -> np.ndarray:
-    """The fluid blocks' lattice; ``compress`` (default ``scene.hydrostatic_start``) applies
-    :func:`_hydrostatic_compression`."""
-    compress = scene.hydrostatic_start if compress is None else compress
+def fluid_lattice(scene: Scene, *, compress: bool) -> np.ndarray:
+    """The fluid blocks' lattice; ``compress`` applies :func:`_hydrostatic_compression` (see :func:`build`)."""
     blocks = []
     for lo, hi in scene.fluid_blocks:
         pts = boundaries.lattice(lo, hi, scene.dx)
