@@ -58,13 +58,15 @@ ENERGY_TOLERANCE = 0.05
 #: the explicit scheme's Taylor-Green remedy (vsph_jax.shifting): constant-D shifting and a 0.001 dx jitter
 SHIFTING = {"shifting": "0.1", "perturbation": "0.001"}
 STANDARD = {"projection": "standard"}
-STANDARD_TGV = STANDARD | {"shifting": "0.3", "perturbation": "0.001", "cfl": "0.125"}
+# the projection's Taylor-Green settings (README, "Taylor-Green with the projection"; validate_taylor_green_shifting_isph.json)
+STANDARD_TGV = STANDARD | {"shifting": "0.3", "perturbation": "0.001", "cfl": "0.18", "kernel": "wendland_c2",
+                           "h_factor": "1.5", "pressure_stabilization": "0.2"}
 
 
 def variants(method: str, case: str):
     """Scene overrides to run (chart, peers), each its own curve: plain; for the explicit Taylor-Green vortex
     also with shifting; for the projection also its standard form (Scene.projection), on Taylor-Green with
-    shifting at half the default step, the setting that runs there (validate_taylor_green_shifting_isph.json)."""
+    STANDARD_TGV, the settings that run there (validate_taylor_green_shifting_isph.json)."""
     if method == "wcsph":
         return [None, SHIFTING] if case == "taylor_green" else [None]
     return [None, STANDARD_TGV if case == "taylor_green" else STANDARD]

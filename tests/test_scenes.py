@@ -134,6 +134,8 @@ def test_overrides_and_unknown_names():
     ({"no_slip": "yes"}, "no_slip='yes'.*true or false"),
     ({"walls": 3}, "walls=3"),
     ({"projection": "implicit"}, "projection='implicit'.*central"),
+    ({"pressure_stabilization": 1.5}, r"pressure_stabilization=1.5.*\[0, 1\]"),
+    ({"pressure_stabilization": float("nan")}, "pressure_stabilization=nan"),
     ({"periodic": (0, 0)}, "periodic"),
     ({"gravity": (0.0, float("nan"))}, "gravity"),
     ({"fluid_blocks": (((-1.0, 0.0), (1.0, 1.0)),)}, r"fluid_blocks\[0\].*inside the domain"),
@@ -141,6 +143,13 @@ def test_overrides_and_unknown_names():
 def test_more_bad_scene_values_raise_clear_errors(changes, match):
     with pytest.raises(scenes.SceneError, match=match):
         dataclasses.replace(scenes.preset("dam_break"), **changes)
+
+
+def test_pressure_stabilization_reaches_the_projection():
+    scene = dataclasses.replace(scenes.preset("taylor_green"), pressure_stabilization=0.2)
+    assert scene.projection_options["stabilization"] == 0.2
+    assert scenes.preset("dam_break").projection_options["stabilization"] == 0.05  # fractional_step's default
+    assert scenes.apply_overrides(scene, {"pressure_stabilization": "0"}).projection_options["stabilization"] == 0.0
 
 
 def test_no_fluid_and_overlapping_walls_are_refused():

@@ -89,6 +89,7 @@ class Scene:
     headroom: float = 0.0
     wall_contact: str = "auto"
     projection: str = "central"
+    pressure_stabilization: float = 0.05
     shifting: float = 0.0
     perturbation: float = 0.0
 
@@ -114,7 +115,8 @@ class Scene:
         """Keyword arguments of :func:`vsph_jax.projection.fractional_step` for this scene: its wall
         contact, its ``projection`` form (``PROJECTION_FORMS``) and, in a box periodic on every axis,
         no free-surface detection (a particle rarefied by the flow keeps its constraint)."""
-        options = {"wall_contact": self.contact} | PROJECTION_FORMS[self.projection]
+        options = ({"wall_contact": self.contact, "stabilization": self.pressure_stabilization}
+                   | PROJECTION_FORMS[self.projection])
         if self.walls == "none":  # periodic on every axis: no free surface to detect
             options["free_surface_threshold"] = 0.0
         return options
@@ -163,6 +165,9 @@ def _validate(s: Scene):
         v = getattr(s, fname)
         if not _finite_number(v) or v < 0:
             _fail(n, fname, v, "expected a finite number >= 0")
+    if not _finite_number(s.pressure_stabilization) or not 0 <= s.pressure_stabilization <= 1:
+        _fail(n, "pressure_stabilization", s.pressure_stabilization,
+              "expected a number in [0, 1] (the projection's compact-Laplacian weight relative to diag(A))")
     for fname in ("dt", "frame_interval"):
         v = getattr(s, fname)
         if v is not None and (not _finite_number(v) or not v > 0):
