@@ -223,7 +223,7 @@ def chart(args) -> dict:
         tgv_res, dam_res, factors, t_tgv, t_dam = [20, 30, 50], [10, 20, 30], [0.5, 1.0, 2.0, 4.0], 1.0, 0.6
     runs = []
     for method in args.methods:
-        for over in variants(method, "taylor_green"):
+        for over in variants(method, "taylor_green") if "taylor_green" in args.cases else []:
             for n in tgv_res:
                 for f in factors:
                     r = run_case("taylor_green", method, n, f, t_tgv, args.dtype, overrides=over)
@@ -231,7 +231,8 @@ def chart(args) -> dict:
                     r["error"] = None if err is None else {"max_speed": err[0], "l2": err[1]}
                     runs.append(r)
                     _say(r, "" if err is None else f"speed err {err[0]:.3g}, L2 {err[1]:.3g}")
-        for over in variants(method, "dam_break"):  # each variant's errors are against its own finest run
+        for over in variants(method, "dam_break") if "dam_break" in args.cases else []:
+            # each variant's errors are against its own finest run
             dam = []
             for n in dam_res:
                 for f in factors:
@@ -251,20 +252,22 @@ def chart(args) -> dict:
                 r["front_vs_martin_moyce"] = dam_error_vs_martin_moyce(r)
             runs.extend(dam)
     # each method's dam-break errors are against its own finest run, so merged methods do not mix
-    runs = _kept_runs(args, "bench_chart.json", {"taylor_green": t_tgv, "dam_break": t_dam}) + runs
+    runs = _kept_runs(args, "bench_chart.json", {"taylor_green": t_tgv, "dam_break": t_dam}, cases=True) + runs
     return finish_chart(runs, args, t_tgv, t_dam)
 
 
-def _kept_runs(args, name: str, t_end: dict) -> list:
+def _kept_runs(args, name: str, t_end: dict, cases: bool = False) -> list:
     """With ``--merge``: the other methods' runs of the stored report ``OUT/name`` (rerun one method
-    only); refused if the stored report ran to other end times."""
+    only; with ``cases``, also the runs of the cases not in ``--cases``); refused if the stored report
+    ran to other end times."""
     path = args.out / name
     if not (args.merge and path.exists()):
         return []
     old = json.loads(path.read_text())
     if old["t_end"] != t_end:
         raise SystemExit(f"--merge: {path} ran to {old['t_end']}, this run to {t_end}; rerun every method")
-    return [r for r in old["runs"] if r["method"] not in args.methods]
+    rerun = set(args.cases) if cases else {r["case"] for r in old["runs"]}
+    return [r for r in old["runs"] if r["method"] not in args.methods or r["case"] not in rerun]
 
 
 def finish_chart(runs, args, t_tgv, t_dam) -> dict:
@@ -330,9 +333,9 @@ def stability(args) -> dict:
     runs = []
     for method in args.methods:
         for case, res, t_end in (("dam_break", dam_res, t_dam), ("taylor_green", tgv_res, t_tgv)):
-            # the projection's standard form with shifting is not in the Taylor-Green rows (not run to t = 10 yet)
-            overs = [None] if (method == "isph" and case == "taylor_green") else variants(method, case)
-            for over in overs:
+            if case not in args.cases:
+                continue
+            for over in variants(method, case):
                 for n in res:
                     for f in factors:
                         if case == "taylor_green" and f < 1 and not args.small:
@@ -344,12 +347,12 @@ def stability(args) -> dict:
                         r["error_at_end"] = None if err is None else {"max_speed": err[0], "l2": err[1]}
                         runs.append(r)
                         _say(r)
-    kept = _kept_runs(args, "bench_stability.json", {"dam_break": t_dam, "taylor_green": t_tgv})
+    kept = _kept_runs(args, "bench_stability.json", {"dam_break": t_dam, "taylor_green": t_tgv}, cases=True)
     methods = [m for m in ("wcsph", "isph") if m in args.methods or any(r["method"] == m for r in kept)]
     runs = kept + runs
     report = {"benchmark": "stability map", "machine": machine(), "dtype": args.dtype,
               "energy_tolerance": ENERGY_TOLERANCE, "t_end": {"dam_break": t_dam, "taylor_green": t_tgv},
-              "particle_shifting": {"wcsph": SHIFTING, "isph": "not run here (validate_taylor_green_shifting_isph.json)"},
+              "particle_shifting": {"wcsph": SHIFTING, "isph": STANDARD_TGV},
               "runs": [_strip(r, keep_frames=False) for r in runs]}
     _plot_stability(report, args.out / "bench_stability.png", methods, factors)
     return report
@@ -370,6 +373,7 @@ def _plot_stability(report, path, methods, factors):
         panels.insert(panels.index(("wcsph", "taylor_green")) + 1, ("wcsph + shifting", "taylor_green"))
     if "isph" in methods:
         panels.insert(panels.index(("isph", "taylor_green")) + 1, ("isph standard", "dam_break"))
+        panels.append(("isph + shifting standard", "taylor_green"))
     cols = 3 if len(panels) > 4 else 2
     rows_n = -(-len(panels) // cols)
     fig, axes = plt.subplots(rows_n, cols, figsize=(5.5 * cols, 3.2 * rows_n), squeeze=False)
@@ -891,6 +895,8 @@ def main(argv=None):
     ap.add_argument("--methods", nargs="+", default=["wcsph", "isph"], choices=("wcsph", "isph"))
     ap.add_argument("--dtype", default="float32", choices=("float32", "float64"))
     ap.add_argument("--small", action="store_true", help="tiny sizes (the test suite)")
+    ap.add_argument("--cases", nargs="+", default=["dam_break", "taylor_green"], choices=("dam_break", "taylor_green"),
+                    help="chart, stability: the cases to run (with --merge the others' stored runs are kept)")
     ap.add_argument("--install", action="store_true", help="peers: install each peer into its own venv first")
     ap.add_argument("--work", default="/tmp/vsph_peers_work", help="peers: scratch folder for their outputs")
     ap.add_argument("--merge", action="store_true", help="chart, stability: keep the other methods' runs of the "
