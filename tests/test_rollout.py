@@ -223,10 +223,13 @@ def test_symmetric_adjoint_equals_autodiff(problems):
         make_step("isph", prob.search, adjoint="symmetric")
 
 
-def test_checkpointed_equals_plain_isph(problems):
+@pytest.mark.parametrize("save_solves", [False, True])
+def test_checkpointed_equals_plain_isph(problems, save_solves):
+    """Checkpointed gradients of a projection rollout equal the plain ones, also with the policy that
+    keeps the forward CG solutions (save_solves: the backward pass then runs no forward CG)."""
     prob = get_problem(problems, "isph")
-    ck = rollout.rollout(prob.step_fn, N_STEPS, observe=observe, every=EVERY, gradient=rollout.Checkpointed.sqrt(),
-                         init_fn=prob.init_fn)
+    ck = rollout.rollout(prob.step_fn, N_STEPS, observe=observe, every=EVERY,
+                         gradient=rollout.Checkpointed.sqrt(save_solves=save_solves), init_fn=prob.init_fn)
     keys = ("viscosity", "gravity", "position")
 
     def loss(values, fn):

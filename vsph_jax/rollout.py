@@ -102,14 +102,28 @@ class Plain(GradientStrategy):
         return block_fn
 
 
+def _save_linear_solves(prim, *_, **__) -> bool:
+    """``jax.checkpoint`` policy: keep the outputs of linear solves (``lax.custom_linear_solve``,
+    which ``jax.scipy.sparse.linalg.cg`` is), recompute everything else."""
+    return prim.name == "custom_linear_solve"
+
+
 class Checkpointed(GradientStrategy):
     r"""``jax.checkpoint`` around blocks of ``block`` steps (memory ~ n/block + block).
 
     ``block=None`` picks the multiple of ``every`` dividing ``n_steps`` that is closest to
     :math:`\sqrt{n}`, the schedule with the least memory for one level of checkpoints.
+
+    ``save_solves=True`` (the projection) also keeps each step's pressure-solve solution from the
+    forward pass (a checkpoint policy that saves the outputs of ``lax.custom_linear_solve``), so the
+    backward pass recomputes a block without re-running its CG solves; the adjoint solves still run.
+    The memory then has a linear part too, one pressure field per solve and step (N numbers, against
+    the dozens of per-pair arrays a plain step stores). Same gradient (``tests/test_rollout.py``);
+    forward mode is unaffected. Measured in ``examples/bench_gradient.py --method isph``.
     """
 
     block: int | None = eqx.field(static=True, default=None)
+    save_solves: bool = eqx.field(static=True, default=False)
 
     def __check_init__(self):
         if self.block is not None and (isinstance(self.block, bool) or not isinstance(self.block, int)
@@ -117,8 +131,8 @@ class Checkpointed(GradientStrategy):
             raise ValueError(f"Checkpointed.block must be a positive integer or None, got block={self.block!r}")
 
     @classmethod
-    def sqrt(cls) -> "Checkpointed":
-        return cls(block=None)
+    def sqrt(cls, save_solves: bool = False) -> "Checkpointed":
+        return cls(block=None, save_solves=save_solves)
 
     def block_length(self, n_steps, every):
         if self.block is not None:
@@ -132,7 +146,7 @@ class Checkpointed(GradientStrategy):
         return best * every
 
     def wrap(self, block_fn):
-        return jax.checkpoint(block_fn)
+        return jax.checkpoint(block_fn, policy=_save_linear_solves if self.save_solves else None)
 
 
 # ------------------------------------------------------------------------- rollout
