@@ -85,7 +85,7 @@ def _scene(case: str, resolution, t_end: float, overrides: dict | None = None):
 
     if case == "taylor_green":
         base = {"dx": str(1.0 / resolution), "t_end": str(t_end), "frame_interval": str(min(0.1, t_end))}
-    elif case in ("dam_break", "dam_break_splishsplash"):
+    elif case in ("dam_break", "dam_break_splishsplash", "dam_break_pysph"):
         base = {"t_end": str(t_end), "frame_interval": "0.02"}
         if resolution is not None:
             base["dx"] = str(1.0 / resolution)
@@ -188,6 +188,13 @@ def dam_error(run: dict, ref: dict, key: str):
         return None
     yi = np.interp(tr[keep], t, y)
     return float(np.max(np.abs(yi - yr[keep]) / np.abs(yr[keep])))
+
+
+def _mm_early(frames, t_max: float = 0.5):
+    """Max relative front error against Martin & Moyce up to t_max (a = 1 m column; before a 4 m tank's far
+    wall is near), the same for every code: frames are dicts with "time" and "front"."""
+    rows = [f for f in frames if f["time"] <= t_max + 1e-9]
+    return dam_error_vs_martin_moyce({"failure": None, "frames": rows}) if len(rows) > 1 else None
 
 
 def dam_error_vs_martin_moyce(run: dict, a: float = 1.0):
@@ -825,13 +832,20 @@ def peers(args) -> dict:
             break
         results["splishsplash"].append(r)
         print({k: r[k] for k in ("method", "wall_time_s", "steps", "fluid")}, flush=True)
-    # vsph_jax on PySPH's dam_break_2d geometry is not built: PySPH's case is compared at its own count
     if not args.small:
+        # vsph_jax at PySPH's dam_break_2d geometry and particle count (scene dam_break_pysph), both forms
+        for over in variants("isph", "dam_break"):
+            r = run_case("dam_break_pysph", "isph", None, 1.0, t_end, args.dtype, overrides=over)
+            results["vsph_jax"].append(_strip(r) | {"front": [{"time": x["time"], "front": x["front"]}
+                                                              for x in r["frames"]],
+                                                    "front_vs_martin_moyce_to_0.5s": _mm_early(r["frames"])})
+            _say(r)
         r = _pysph("dam_break_2d", ["--scheme", "sisph", "--openmp", "--tf", str(t_end)], work / "pysph_dam")
         if r is None:
             print("PySPH not installed (run with --install); skipped", flush=True)
         else:
             r["front"] = _pysph_dam_front(r["out"])
+            r["front_vs_martin_moyce_to_0.5s"] = _mm_early(r["front"]["rows"])
             results["pysph"].append(r)
             print({k: r[k] for k in ("example", "wall_time_s", "returncode")}, flush=True)
             r = _pysph("taylor_green", ["--scheme", "sisph", "--re", "100", "--nx", "50", "--openmp", "--tf", "2.0"],

@@ -206,6 +206,18 @@ def test_dam_break_stable_at_ten_times_explicit_dt():
     assert result.summary["diagnostics"]["max_speed"] < 1.5 * v_free_fall
 
 
+def test_standard_form_dam_break_from_rest_at_dx_003():
+    """Regression (2026-12-14): at dx = 0.03 the standard form stopped at step 1 on "relative residual 0.71":
+    wall columns out of the fluid's reach (zero rows of A) carried a density-feedback right-hand side that no
+    pressure can meet. Their rows are left out of the system and of its reported residual."""
+    scene = dataclasses.replace(scenes.apply_overrides(scenes.preset("dam_break"), {"projection": "standard"}),
+                                dx=0.03)
+    setup = scenes.build(scene, method="isph")
+    result = driver.simulate(setup, method="isph", t_end=6 * setup.dt, frame_interval=3 * setup.dt)
+    assert result.summary["steps"] >= 6
+    assert result.summary["diagnostics"]["solver_residual_max"] <= 1e-3
+
+
 def test_standard_form_meets_the_density_feedback_constraint():
     """theta = 0, non-incremental, beta = 1 in a periodic box: D_w G v^{n+1/2} = -beta D_w (rho - rho0)/dt
     + L dP up to a uniform offset (the removed mean), and P^{n-1/2} is only the solver's starting point."""
@@ -227,8 +239,8 @@ def test_standard_form_meets_the_density_feedback_constraint():
                     nbrs, setup.system, dt)
     np.testing.assert_allclose(np.asarray(c.velocity), np.asarray(d.velocity), rtol=0, atol=1e-9)
     np.testing.assert_allclose(np.asarray(a.velocity), np.asarray(c.velocity), rtol=0, atol=1e-8)
-    assert "stabilization" not in opts
-    ps = pressure_system(state.position, setup.system, pairs_of(nb), dt, 0.0, 0.05)  # fractional_step's default
+    assert opts["stabilization"] == 0.05  # Scene.pressure_stabilization's default, fractional_step's too
+    ps = pressure_system(state.position, setup.system, pairs_of(nb), dt, 0.0, opts["stabilization"])
     assert bool(ps.constrained.all())
     err = np.asarray(ps.rho) - 1000.0
     assert np.abs(err).max() > 1.0  # the perturbed lattice has density errors to remove

@@ -163,9 +163,13 @@ class ConjugateGradient(LinearSolver):
         # rows with a zero diagonal (e.g. a wall unknown with no fluid in reach) are zero rows: their
         # value is 0 and, masked outside the solve, so is their adjoint (an adjoint right-hand side
         # there would never converge and the preconditioned CG would break down into NaN)
+        # (their rows are also left out of the reported residual: no x can meet a right-hand side there. The
+        # standard form's density feedback gives one to a wall column out of the fluid's reach whose own
+        # summation density is off rho0, e.g. at a tank's far corners at dx = 0.03: reporting it made a
+        # consistent solve read as a relative residual of 0.71)
         active = diagonal > 0
-        x, _ = jsl.cg(shifted, jnp.where(active, rhs, 0.0), tol=self.tol, atol=self.tol * scale,
-                      maxiter=self.maxiter, M=precond)
+        rhs = jnp.where(active, rhs, 0.0)
+        x, _ = jsl.cg(shifted, rhs, tol=self.tol, atol=self.tol * scale, maxiter=self.maxiter, M=precond)
         x = jnp.where(active, x, 0.0)
         return x, _info(operator, x, rhs, self.tol, scale)
 
@@ -181,7 +185,8 @@ class DenseSolve(LinearSolver):
         active = diagonal > 0
         # rows/columns without a constraint are identity rows with zero right-hand side
         a = jnp.where(active[:, None] & active[None, :], a, jnp.where(jnp.eye(n, dtype=bool), 1.0, 0.0))
-        x = jnp.linalg.solve(a, jnp.where(active, rhs, 0.0))
+        rhs = jnp.where(active, rhs, 0.0)  # zero rows: see ConjugateGradient.solve
+        x = jnp.linalg.solve(a, rhs)
         return x, _info(operator, x, rhs, self.tol, scale)
 
 
@@ -521,8 +526,12 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
                 if guess is None:
                     return solve_with(ps, slv, diagonal, rhs, scale)
                 # start from `guess`: solve for the difference (A guess lies in A's range exactly, so only the
-                # physical rhs has its mean removed and the solution does not depend on the guess)
-                y, info = solve_with(ps, slv, diagonal, rhs - ps.apply(guess), scale)
+                # physical rhs has its mean removed and the solution does not depend on the guess). The
+                # tolerance is relative to the whole system's rhs, |A (y + guess) - b| <= tol |b|: relative to
+                # the difference's rhs, which a good guess makes round-off, float32 cannot meet it (the dam break
+                # at dx = 0.03 from rest stopped at step 1 with a "residual" of 0.71 of a rhs of round-off)
+                whole = jnp.linalg.norm(jnp.where(ps.constrained, rhs, 0.0))
+                y, info = solve_with(ps, slv, diagonal, rhs - ps.apply(guess), jnp.maximum(scale, whole))
                 return y + guess, info
 
             return known, no_dirichlet, solve

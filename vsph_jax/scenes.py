@@ -237,6 +237,10 @@ def _presets() -> dict:
             _dam_break(a=1.0, dx=0.02, name="dam_break_splishsplash", length=5.0, height=3.0, width=0.98, depth=1.98),
             description="2D dam break at SPlisHSPlasH's geometry: 0.98 x 1.98 m column, 5 x 3 m box, 4,851 particles",
         ),
+        dataclasses.replace(
+            _dam_break(a=1.0, dx=0.03, name="dam_break_pysph", length=4.0, height=4.0, width=1.02, depth=2.01),
+            description="2D dam break at PySPH's dam_break_2d geometry and count: 1 x 2 m column (34 x 67 particles at dx 0.03), 4 x 4 m box",
+        ),
         _dam_break(dim=3, dx=0.1, name="dam_break_3d",
                    description="3D dam break, column a x a/2 x 2a in a 5a x a/2 tank, a = 1 m"),
         Scene(
