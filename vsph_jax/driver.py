@@ -125,12 +125,13 @@ def reverse_mode_step(method: str, search: NeighborSearch, projection_options: d
     the explicit step with its symmetric adjoint and a :class:`~vsph_jax.rollout.Plain` rollout (it
     stores about one state a step and recomputes nothing: README, "Gradient cost and memory"), the
     projection with :class:`~vsph_jax.rollout.Checkpointed` blocks of about sqrt(n) steps (its CG
-    steps store more). Forward mode (``jax.jvp``) needs :func:`make_step`'s default adjoint."""
+    steps store more) that keep the forward solves (``save_solves``: the backward pass runs no forward CG).
+    Forward mode (``jax.jvp``) needs :func:`make_step`'s default adjoint."""
     from . import rollout
 
     if method == "wcsph":
         return (*make_step(method, search, projection_options, adjoint="symmetric"), rollout.Plain())
-    return (*make_step(method, search, projection_options), rollout.Checkpointed.sqrt())
+    return (*make_step(method, search, projection_options), rollout.Checkpointed.sqrt(save_solves=True))
 
 
 def chunk_function(step_fn, n_steps: int, check: FaultCheck | None = None):
