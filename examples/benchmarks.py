@@ -59,7 +59,7 @@ ENERGY_TOLERANCE = 0.05
 SHIFTING = {"shifting": "0.1", "perturbation": "0.001"}
 STANDARD = {"projection": "standard"}
 # the projection's Taylor-Green settings (README, "Taylor-Green with the projection"; validate_taylor_green_shifting_isph.json)
-STANDARD_TGV = STANDARD | {"shifting": "0.3", "perturbation": "0.001", "cfl": "0.18", "kernel": "wendland_c2",
+STANDARD_TGV = STANDARD | {"shifting": "0.3", "perturbation": "0.05", "cfl": "0.5", "kernel": "wendland_c2",
                            "h_factor": "1.5", "pressure_stabilization": "0.2"}
 
 
