@@ -60,7 +60,7 @@ SHIFTING = {"shifting": "0.1", "perturbation": "0.001"}
 STANDARD = {"projection": "standard"}
 # the projection's Taylor-Green settings (README, "Taylor-Green with the projection"; validate_taylor_green_shifting_isph.json)
 STANDARD_TGV = STANDARD | {"shifting": "0.3", "perturbation": "0.05", "cfl": "0.5", "kernel": "wendland_c2",
-                           "h_factor": "1.5", "pressure_stabilization": "0.2"}
+                           "h_factor": "1.85", "pressure_stabilization": "0.2"}
 
 
 def variants(method: str, case: str):
