@@ -259,22 +259,20 @@ def chart(args) -> dict:
                 r["front_vs_martin_moyce"] = dam_error_vs_martin_moyce(r)
             runs.extend(dam)
     # each method's dam-break errors are against its own finest run, so merged methods do not mix
-    runs = _kept_runs(args, "bench_chart.json", {"taylor_green": t_tgv, "dam_break": t_dam}, cases=True) + runs
+    runs = _kept_runs(args, "bench_chart.json", {"taylor_green": t_tgv, "dam_break": t_dam}) + runs
     return finish_chart(runs, args, t_tgv, t_dam)
 
 
-def _kept_runs(args, name: str, t_end: dict, cases: bool = False) -> list:
-    """With ``--merge``: the other methods' runs of the stored report ``OUT/name`` (rerun one method
-    only; with ``cases``, also the runs of the cases not in ``--cases``); refused if the stored report
-    ran to other end times."""
+def _kept_runs(args, name: str, t_end: dict) -> list:
+    """With ``--merge``: the stored report ``OUT/name``'s runs of the other methods and of the cases not in
+    ``--cases`` (rerun one method or one case only); refused if the stored report ran to other end times."""
     path = args.out / name
     if not (args.merge and path.exists()):
         return []
     old = json.loads(path.read_text())
     if old["t_end"] != t_end:
         raise SystemExit(f"--merge: {path} ran to {old['t_end']}, this run to {t_end}; rerun every method")
-    rerun = set(args.cases) if cases else {r["case"] for r in old["runs"]}
-    return [r for r in old["runs"] if r["method"] not in args.methods or r["case"] not in rerun]
+    return [r for r in old["runs"] if r["method"] not in args.methods or r["case"] not in args.cases]
 
 
 def finish_chart(runs, args, t_tgv, t_dam) -> dict:
@@ -354,7 +352,7 @@ def stability(args) -> dict:
                         r["error_at_end"] = None if err is None else {"max_speed": err[0], "l2": err[1]}
                         runs.append(r)
                         _say(r)
-    kept = _kept_runs(args, "bench_stability.json", {"dam_break": t_dam, "taylor_green": t_tgv}, cases=True)
+    kept = _kept_runs(args, "bench_stability.json", {"dam_break": t_dam, "taylor_green": t_tgv})
     methods = [m for m in ("wcsph", "isph") if m in args.methods or any(r["method"] == m for r in kept)]
     runs = kept + runs
     report = {"benchmark": "stability map", "machine": machine(), "dtype": args.dtype,

@@ -101,8 +101,12 @@ from .lagrangian import (System, constraint_density, density, external_energy, f
 from .neighbors import NeighborList, NeighborSearch, did_overflow, pairs_of
 from .particles import State
 
-__all__ = ["LinearSolver", "ConjugateGradient", "DenseSolve", "SolveInfo", "fractional_step", "PressureSystem",
+__all__ = ["LinearSolver", "ConjugateGradient", "DenseSolve", "SolveInfo", "STABILIZATION", "fractional_step", "PressureSystem",
            "pressure_system", "check_model", "compliance", "explicit_force"]
+
+
+#: default weight gamma of the pressure stabilisation (fractional_step's ``stabilization``, Scene.pressure_stabilization)
+STABILIZATION = 0.05
 
 
 class SolveInfo(eqx.Module):
@@ -346,7 +350,7 @@ def explicit_force(x, v, p, system, pairs, ps):
 
 def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None, constraint: str = "velocity",
                     newton_iterations: int = 3, free_surface_threshold: float = 0.95, theta: float = 1.0,
-                    stabilization: float = 0.05, wall_contact: str = "bilateral", density_feedback: float = 0.0,
+                    stabilization: float = STABILIZATION, wall_contact: str = "bilateral", density_feedback: float = 0.0,
                     incremental: bool = True):
     r"""Build the projection step.
 
@@ -530,7 +534,8 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
                 # tolerance is relative to the whole system's rhs, |A (y + guess) - b| <= tol |b|: relative to
                 # the difference's rhs, which a good guess makes round-off, float32 cannot meet it (the dam break
                 # at dx = 0.03 from rest stopped at step 1 with a "residual" of 0.71 of a rhs of round-off)
-                whole = jnp.linalg.norm(jnp.where(ps.constrained, rhs, 0.0))
+                # (over the rows the solvers keep: diagonal > 0, see ConjugateGradient.solve)
+                whole = jnp.linalg.norm(jnp.where(diagonal > 0, rhs, 0.0))
                 y, info = solve_with(ps, slv, diagonal, rhs - ps.apply(guess), jnp.maximum(scale, whole))
                 return y + guess, info
 

@@ -35,6 +35,7 @@ from .kernels import CubicSpline, Kernel, WendlandC2
 from .lagrangian import ArtificialViscosity, Model, MorrisViscosity, QuadraticEnergy, System, TaitEnergy
 from .neighbors import make_space
 from .particles import FLUID, WALL, Particles, State
+from .projection import STABILIZATION
 from .shifting import ParticleShifting
 
 __all__ = ["Scene", "Setup", "SceneError", "PRESETS", "preset", "build", "build_from_particles", "load_toml", "apply_overrides",
@@ -89,7 +90,7 @@ class Scene:
     headroom: float = 0.0
     wall_contact: str = "auto"
     projection: str = "central"
-    pressure_stabilization: float = 0.05
+    pressure_stabilization: float = STABILIZATION
     shifting: float = 0.0
     perturbation: float = 0.0
 
