@@ -192,7 +192,7 @@ def loss_of_pressure(traj):
 
 
 def test_symmetric_adjoint_equals_autodiff(problems):
-    """The explicit step's forward-over-reverse adjoint (explicit.py, adjoint="symmetric") gives the
+    """The explicit step's reverse-over-forward adjoint (explicit.py, adjoint="symmetric") gives the
     gradient of the default reverse-over-reverse one for all nine parameters, for a loss of positions
     and velocities (the density cotangent is zero and skipped) and one that reads the pressure, and
     the same forward values; forward mode through it raises."""

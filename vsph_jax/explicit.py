@@ -49,12 +49,19 @@ system),
 
 .. math::
     w^T \frac{\partial F}{\partial \theta}
-    = \frac{\partial}{\partial \theta}\Big(w\cdot\partial_x L - w\cdot\partial_v R\Big)
-    = \frac{d}{d\epsilon}\,\nabla_\theta\Big[L(x + \epsilon w, v) - R(x, v + \epsilon w, \rho(x))\Big]_{\epsilon=0},
+    = \nabla_\theta\,\big(w\cdot F(\theta)\big)
+    = \nabla_\theta\Big(D_x L(x, v)[w] - D_v R(x, v, \rho(x))[w]\Big),
 
-one ``jax.jvp`` of ``jax.grad`` (forward over reverse) evaluated from the step's inputs alone: no
-intermediate of the force pass is stored, so a plain rollout gradient keeps only the states (about
-0.13 MiB a step for 400 particles) and never recomputes a forward block. The densities, also returned
+the gradient (reverse mode) of two directional derivatives (``jax.jvp``: L along w in x, R along w in v
+with the densities of x; w . F is the rate of the Lagrangian along a virtual displacement w, and of
+the dissipation along a virtual velocity w). Reverse over forward, evaluated from the step's inputs
+alone: no intermediate of the force pass is stored, so a plain rollout gradient keeps only the states
+and pair lists (about 0.13 MiB a step for 400 particles) and never recomputes a forward block. Both
+directional derivatives start from the same positions, so the pair geometry and the densities are
+evaluated once. (Until 2026-12-16 this was forward over reverse, ``jax.jvp`` in e of
+``jax.grad`` of :math:`L(x + e w, v) - R(x, v + e w, \rho(x))`: the same numbers to 1e-14, but the
+geometry at :math:`x + e w` and at x were two computations; measured 3.49 against 2.90 rollouts for
+a gradient, 20 x 20, 100 steps, one core.) The densities, also returned
 (for the pressure and the energy), add :math:`\bar\rho^T \partial\rho/\partial\theta`, skipped at run
 time when that cotangent is zero. The value is the same derivative (``tests/test_rollout.py``: equal to
 the default to round-off for every parameter); the costs are in README.md (``bench_gradient.py``).
@@ -104,19 +111,19 @@ def _symmetric_force_bwd(residuals, cotangents, perturbed, args, pairs):
     w, w_rho = cotangents
     diff, static = eqx.partition(args, eqx.is_inexact_array)
 
-    def potential(diff, e):
-        # dF . w  =  d/de grad_(x,v,theta) [L(x + e w, v) - R(x, v + e w, rho(x))] at e = 0
+    def w_dot_force(diff):
+        # w . F(theta) = D_x L(x, v)[w] - D_v R(x, v, rho(x))[w]; its gradient in theta is w^T dF/dtheta
         x, v, system = eqx.combine(diff, static)
-        value = lagrangian(x + e * w, v, system, pairs)[0]
+        rate = jax.jvp(lambda y: lagrangian(y, v, system, pairs)[0], (x,), (w,))[1]
         if system.model.dissipation:
-            value = value - rayleigh_dissipation(x, v + e * w, system, pairs, density(x, system, pairs))
-        return value
+            rho = density(x, system, pairs)
+            rate = rate - jax.jvp(lambda u: rayleigh_dissipation(x, u, system, pairs, rho), (v,), (w,))[1]
+        return rate
 
     zeros = jax.tree_util.tree_map(jnp.zeros_like, diff)
     grad = zeros
     if w is not None:  # None: a symbolic zero (equinox), the output was not differentiated
-        e = jnp.zeros((), w.dtype)
-        grad = jax.jvp(lambda e: jax.grad(potential)(diff, e), (e,), (jnp.ones_like(e),))[1]
+        grad = jax.grad(w_dot_force)(diff)
     if w_rho is None:
         return grad
 
