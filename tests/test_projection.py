@@ -218,6 +218,22 @@ def test_standard_form_dam_break_from_rest_at_dx_003():
     assert result.summary["diagnostics"]["solver_residual_max"] <= 1e-3
 
 
+def test_standard_form_keeps_a_tank_at_rest():
+    """Regression (2026-12-16): the two-sided density feedback pulled the rows below the free surface
+    (deficient support, 0.95-1 rho0, still constrained) to rho0 and set the tank moving at 0.2 m/s by t = 1;
+    scenes with a free surface use the compression-only feedback (0.006 m/s measured)."""
+    scene = scenes.apply_overrides(scenes.preset("hydrostatic"), {"projection": "standard"})
+    assert scene.projection_options["feedback_compression_only"] is True
+    for closed in ("taylor_green", "cavity_re100"):
+        opts = scenes.apply_overrides(scenes.preset(closed), {"projection": "standard"}).projection_options
+        assert "feedback_compression_only" not in opts, closed
+    setup = scenes.build(scene, method="isph")
+    result = driver.simulate(setup, method="isph", t_end=1.0, frame_interval=0.5)
+    assert result.summary["diagnostics"]["max_speed"] < 0.02 * np.sqrt(9.81 * 1.0)
+    history = result.history
+    assert max(h["max_speed"] for h in history[len(history) // 2:]) < 0.02
+
+
 def test_standard_form_meets_the_density_feedback_constraint():
     """theta = 0, non-incremental, beta = 1 in a periodic box: D_w G v^{n+1/2} = -beta D_w (rho - rho0)/dt
     + L dP up to a uniform offset (the removed mean), and P^{n-1/2} is only the solver's starting point."""

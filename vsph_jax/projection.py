@@ -351,7 +351,7 @@ def explicit_force(x, v, p, system, pairs, ps):
 def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None, constraint: str = "velocity",
                     newton_iterations: int = 3, free_surface_threshold: float = 0.95, theta: float = 1.0,
                     stabilization: float = STABILIZATION, wall_contact: str = "bilateral", density_feedback: float = 0.0,
-                    incremental: bool = True):
+                    incremental: bool = True, feedback_compression_only: bool = False):
     r"""Build the projection step.
 
     Args:
@@ -372,6 +372,8 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
         wall_contact: ``"bilateral"`` (walls push and pull) or ``"unilateral"`` (a wall unknown
             whose :math:`P^{n+1/2}` comes out negative is released and the system solved again).
         density_feedback: ``beta`` of the density-error term (see below); 0 is the paper's.
+        feedback_compression_only: the density-error term acts on compression only,
+            :math:`\max(\rho - \rho_0, 0)` (see below).
         incremental: True is the paper's incremental form (the predictor carries
             :math:`P^{n-1/2}`, the solve gives :math:`\Delta P`); False drops the pressure from the
             predictor (Chorin's projection: the solve gives the whole pressure). See below.
@@ -441,6 +443,19 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
     ``theta = 0, incremental = False, density_feedback = 1``. On the dam break (a/20, the paper's
     form, unilateral walls) a compression-only feedback of 0.5 stopped the run at t = 0.045 s
     (12 % density error) against t = 0.96 s without: it is not used there.
+
+    Compression-only feedback (``feedback_compression_only=True``: :math:`\max(\rho - \rho_0, 0)` in
+    place of :math:`\rho - \rho_0`). A density deficit is not always an expansion: a particle within 2h
+    of a free surface has a deficient kernel support, and the rows just below the surface sit at
+    0.95-1 :math:`\rho_0`, above the free-surface threshold, so they keep their constraint. The two-sided
+    term asks them to regain :math:`\rho_0` within a step, which pulls the surface down: a hydrostatic
+    tank (standard form, float32, 400 particles) moved at 0.2 m/s at t = 1 s, against 0.006 m/s with
+    the compression-only term. On SPlisHSPlasH's dam break (4,851 particles, to t = 1 s) the fluid's SPH
+    volume drifted by -0.4 % with the two-sided term and by +0.05 % with compression only, the largest
+    compression was 4.1 % against 1.8 %, and the run took 316 s against 243 s (one loaded core, 2026-12-16).
+    SPlisHSPlasH's DFSPH and IISPH likewise correct compression only. Where no free surface can form (a
+    periodic box, a closed cavity) every deficit is an expansion and the two-sided term is right:
+    :attr:`~vsph_jax.scenes.Scene.projection_options` chooses compression only for scenes with a free surface.
     """
     if constraint not in ("velocity", "position"):
         raise ValueError(f"constraint={constraint!r}; allowed: 'velocity', 'position'")
@@ -546,6 +561,8 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
             rhs = ps.restrict(ps.weight * ps.density_rate(v_tilde + theta * v)) - ps.apply_from(known)
             if density_feedback:
                 err = ps.rho - system.model.rest_density
+                if feedback_compression_only:
+                    err = jnp.maximum(err, 0.0)
                 rhs = rhs + (1.0 + theta) * density_feedback / dt * ps.restrict(ps.weight * err)
             if incremental:
                 y, info = solve(rhs)

@@ -114,13 +114,27 @@ class Scene:
     @property
     def projection_options(self) -> dict:
         """Keyword arguments of :func:`vsph_jax.projection.fractional_step` for this scene: its wall
-        contact, its ``projection`` form (``PROJECTION_FORMS``) and, in a box periodic on every axis,
-        no free-surface detection (a particle rarefied by the flow keeps its constraint)."""
+        contact, its ``projection`` form (``PROJECTION_FORMS``), in a box periodic on every axis no
+        free-surface detection (a particle rarefied by the flow keeps its constraint), and with a free
+        surface a compression-only density feedback (see :func:`~vsph_jax.projection.fractional_step`)."""
         options = ({"wall_contact": self.contact, "stabilization": self.pressure_stabilization}
                    | PROJECTION_FORMS[self.projection])
         if self.walls == "none":  # periodic on every axis: no free surface to detect
             options["free_surface_threshold"] = 0.0
+        if options.get("density_feedback") and self.has_free_surface:
+            # a density deficit near a free surface is deficient support, not expansion (projection.py)
+            options["feedback_compression_only"] = True
         return options
+
+    @property
+    def has_free_surface(self) -> bool:
+        """Whether the fluid can have a free surface: unless the box is periodic on every axis, or closed
+        (``walls = "box"``) with one fluid block filling it (a cavity, a channel)."""
+        if self.walls == "none":
+            return False
+        fills = any(all(abs(a - b) <= 1e-9 * max(1.0, abs(b)) for a, b in zip((*lo, *hi), (*self.lower, *self.upper)))
+                    for lo, hi in self.fluid_blocks)
+        return not (self.walls == "box" and fills)
 
 
 def _fail(scene_name, field_name, value, allowed):
