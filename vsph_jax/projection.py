@@ -451,8 +451,9 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
     term asks them to regain :math:`\rho_0` within a step, which pulls the surface down: a hydrostatic
     tank (standard form, float32, 400 particles) moved at 0.2 m/s at t = 1 s, against 0.006 m/s with
     the compression-only term. On SPlisHSPlasH's dam break (4,851 particles, to t = 1 s) the fluid's SPH
-    volume drifted by -0.4 % with the two-sided term and by +0.05 % with compression only, the largest
-    compression was 4.1 % against 1.8 %, and the run took 316 s against 243 s (one loaded core, 2026-12-16).
+    volume changed by -0.42 % from t = 0.3 to 1 s with the two-sided term and by +0.08 % with compression
+    only, and the run took 316 s against 243 s (one loaded core, 2026-12-16); on PySPH's, about 480 s
+    against 168 s.
     SPlisHSPlasH's DFSPH and IISPH likewise correct compression only. Where no free surface can form (a
     periodic box, a closed cavity) every deficit is an expansion and the two-sided term is right:
     :attr:`~vsph_jax.scenes.Scene.projection_options` chooses compression only for scenes with a free surface.
