@@ -815,15 +815,16 @@ def peers(args) -> dict:
     t_end = 0.2 if args.small else 1.0
     work = Path(args.work)
     results = {"splishsplash": [], "pysph": [], "vsph_jax": []}
+    dam, tgv = "dam_break" in args.cases, "taylor_green" in args.cases
     # vsph_jax: the projection at SPlisHSPlasH's geometry (dam_break_splishsplash), the paper's form and the
     # standard form, default and doubled dt
-    for over in variants("isph", "dam_break")[:1 if args.small else None]:
+    for over in (variants("isph", "dam_break")[:1 if args.small else None] if dam else []):
         for f in ([1.0] if args.small else [1.0, 2.0]):
             r = run_case("dam_break_splishsplash", "isph", None, f, t_end, args.dtype, overrides=over)
             results["vsph_jax"].append(_strip(r) | {"front": [{"time": x["time"], "front": x["front"]}
                                                               for x in r["frames"]]})
             _say(r)
-    for method_id, max_dt in ((4, 0.005), (3, 0.001)):
+    for method_id, max_dt in (((4, 0.005), (3, 0.001)) if dam else ()):
         r = _splishsplash(method_id, max_dt, work / f"splash_{method_id}", t_end)
         if r is None:
             print("SPlisHSPlasH not installed (run with --install); skipped", flush=True)
@@ -832,32 +833,51 @@ def peers(args) -> dict:
         print({k: r[k] for k in ("method", "wall_time_s", "steps", "fluid")}, flush=True)
     if not args.small:
         # vsph_jax at PySPH's dam_break_2d geometry and particle count (scene dam_break_pysph), both forms
-        for over in variants("isph", "dam_break"):
+        for over in (variants("isph", "dam_break") if dam else []):
             r = run_case("dam_break_pysph", "isph", None, 1.0, t_end, args.dtype, overrides=over)
             results["vsph_jax"].append(_strip(r) | {"front": [{"time": x["time"], "front": x["front"]}
                                                               for x in r["frames"]],
                                                     "front_vs_martin_moyce_to_0.5s": _mm_early(r["frames"])})
             _say(r)
-        r = _pysph("dam_break_2d", ["--scheme", "sisph", "--openmp", "--tf", str(t_end)], work / "pysph_dam")
-        if r is None:
+        installed = (PEERS_DIR / "pysph" / "bin" / "pysph").exists()
+        if not installed:
             print("PySPH not installed (run with --install); skipped", flush=True)
-        else:
+        if installed and dam:
+            r = _pysph("dam_break_2d", ["--scheme", "sisph", "--openmp", "--tf", str(t_end)], work / "pysph_dam")
             r["front"] = _pysph_dam_front(r["out"])
             r["front_vs_martin_moyce_to_0.5s"] = _mm_early(r["front"]["rows"])
             results["pysph"].append(r)
             print({k: r[k] for k in ("example", "wall_time_s", "returncode")}, flush=True)
+        if installed and tgv:
             r = _pysph("taylor_green", ["--scheme", "sisph", "--re", "100", "--nx", "50", "--openmp", "--tf", "2.0"],
                        work / "pysph_tgv")
             r["errors"] = _pysph_tgv_errors(r["out"])
             results["pysph"].append(r)
             print({k: r[k] for k in ("example", "wall_time_s", "returncode")}, flush=True)
-        for method in args.methods:
+        for method in (args.methods if tgv else []):
             for over in variants(method, "taylor_green"):
                 r = run_case("taylor_green", method, 50, 1.0, 2.0, args.dtype, overrides=over)
                 e = tgv_error_at(r, 2.0)
                 results["vsph_jax"].append(_strip(r) | {"error_at_2": e, "max_speed_error_max": max(
                     (abs(x["max_speed_error"]) for x in r["frames"]), default=None)})
                 _say(r)
+    today = machine()["date"]
+    for entries in results.values():
+        for r in entries:
+            r.setdefault("date", today)
+    path = args.out / "bench_peers.json"
+    if args.merge and path.exists():
+        # keep the stored runs of the cases not rerun (each entry says when it was measured)
+        old = json.loads(path.read_text())
+        old_date = old.get("machine", {}).get("date")
+
+        def case_of(code, r):
+            name = r.get("case") or r.get("example") or "dam_break"
+            return "taylor_green" if name.startswith("taylor_green") else "dam_break"
+
+        for code, entries in old.get("results", {}).items():
+            kept = [dict(r, date=r.get("date", old_date)) for r in entries if case_of(code, r) not in args.cases]
+            results[code] = kept + results.get(code, [])
     report = {"benchmark": "peers", "machine": machine(), "t_end_dam_break": t_end, "results": results}
     _plot_peers(report, args.out / "bench_peers.png")
     return report
@@ -908,11 +928,11 @@ def main(argv=None):
     ap.add_argument("--dtype", default="float32", choices=("float32", "float64"))
     ap.add_argument("--small", action="store_true", help="tiny sizes (the test suite)")
     ap.add_argument("--cases", nargs="+", default=["dam_break", "taylor_green"], choices=("dam_break", "taylor_green"),
-                    help="chart, stability: the cases to run (with --merge the others' stored runs are kept)")
+                    help="chart, stability, peers: the cases to run (with --merge the others' stored runs are kept)")
     ap.add_argument("--install", action="store_true", help="peers: install each peer into its own venv first")
     ap.add_argument("--work", default="/tmp/vsph_peers_work", help="peers: scratch folder for their outputs")
-    ap.add_argument("--merge", action="store_true", help="chart, stability: keep the other methods' runs of the "
-                                                           "existing OUT/bench_chart.json or bench_stability.json")
+    ap.add_argument("--merge", action="store_true", help="chart, stability, peers: keep the other methods' (peers: "
+                                                           "cases') runs of the existing OUT/bench_<what>.json")
     ap.add_argument("--from-json", action="store_true", help="chart: recompute errors and the picture from the "
                                                                  "runs in OUT/bench_chart.json")
     ap.add_argument("--out", type=Path, default=RESULTS)
