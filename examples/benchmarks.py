@@ -759,9 +759,12 @@ def _splishsplash(method_id: int, max_dt: float, workdir: Path, t_end: float) ->
             "max_height": max((y for _, _, y, _ in rows), default=None)}
 
 
+def _pysph_exe() -> Path:
+    return PEERS_DIR / "pysph" / "bin" / "pysph"
+
+
 def _pysph(example: str, extra: list, workdir: Path) -> dict | None:
-    venv = PEERS_DIR / "pysph"
-    exe = venv / "bin" / "pysph"
+    exe = _pysph_exe()
     if not exe.exists():
         return None
     if workdir.exists():
@@ -813,6 +816,11 @@ def peers(args) -> dict:
     if args.install:
         install_peers(PEERS_DIR)
     t_end = 0.2 if args.small else 1.0
+    path = args.out / "bench_peers.json"
+    old = json.loads(path.read_text()) if args.merge and path.exists() else None
+    if old is not None and old["t_end_dam_break"] != t_end:  # as _kept_runs refuses for chart and stability
+        raise SystemExit(f"--merge: {path} ran the dam break to {old['t_end_dam_break']}, this run to {t_end}; "
+                         "rerun every case")
     work = Path(args.work)
     results = {"splishsplash": [], "pysph": [], "vsph_jax": []}
     dam, tgv = "dam_break" in args.cases, "taylor_green" in args.cases
@@ -839,7 +847,7 @@ def peers(args) -> dict:
                                                               for x in r["frames"]],
                                                     "front_vs_martin_moyce_to_0.5s": _mm_early(r["frames"])})
             _say(r)
-        installed = (PEERS_DIR / "pysph" / "bin" / "pysph").exists()
+        installed = _pysph_exe().exists()
         if not installed:
             print("PySPH not installed (run with --install); skipped", flush=True)
         if installed and dam:
@@ -865,18 +873,16 @@ def peers(args) -> dict:
     for entries in results.values():
         for r in entries:
             r.setdefault("date", today)
-    path = args.out / "bench_peers.json"
-    if args.merge and path.exists():
+    if old is not None:
         # keep the stored runs of the cases not rerun (each entry says when it was measured)
-        old = json.loads(path.read_text())
         old_date = old.get("machine", {}).get("date")
 
-        def case_of(code, r):
-            name = r.get("case") or r.get("example") or "dam_break"
+        def case_of(r):
+            name = r.get("case") or r.get("example") or "dam_break"  # SPlisHSPlasH's entries: the dam break
             return "taylor_green" if name.startswith("taylor_green") else "dam_break"
 
         for code, entries in old.get("results", {}).items():
-            kept = [dict(r, date=r.get("date", old_date)) for r in entries if case_of(code, r) not in args.cases]
+            kept = [dict(r, date=r.get("date", old_date)) for r in entries if case_of(r) not in args.cases]
             results[code] = kept + results.get(code, [])
     report = {"benchmark": "peers", "machine": machine(), "t_end_dam_break": t_end, "results": results}
     _plot_peers(report, args.out / "bench_peers.png")
