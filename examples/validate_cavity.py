@@ -84,6 +84,7 @@ def main(argv=None):
     model = setup.system.model
     u_ghia, v_ghia = ghia(100 if args.scene.endswith("100") else 1000)
     frames = []
+    t0 = time.perf_counter()
 
     def on_frame(_, f):
         fluid = f["kind"] == 0
@@ -93,8 +94,8 @@ def main(argv=None):
         pv = np.stack([v_ghia[:, 0], np.full(len(v_ghia), 0.5)], -1)
         frames.append((float(f["time"]), shepard(pu, x, v[:, 0], vol, float(model.h), model.kernel),
                        shepard(pv, x, v[:, 1], vol, float(model.h), model.kernel)))
+        print(f"t = {frames[-1][0]:.2f} s after {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
 
-    t0 = time.perf_counter()
     result = simulate(setup, method=args.method, on_frame=on_frame)
     wall = time.perf_counter() - t0
     t, u, v = frames[-1]

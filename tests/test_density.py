@@ -1,5 +1,4 @@
 """Summation density (eq. 4) and its rate (eq. 35) against independent computations."""
-import dataclasses
 
 import jax
 import jax.numpy as jnp

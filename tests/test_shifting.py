@@ -1,7 +1,6 @@
 """Particle shifting (vsph_jax.shifting): fixed point, direction, velocity correction, opt-in."""
 import dataclasses
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest

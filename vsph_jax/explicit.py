@@ -79,7 +79,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .diagnostics import StepStats, step_stats
+from .diagnostics import step_stats
 from .lagrangian import (System, density, kinetic_energy, lagrangian, potential_of_density, pressure,
                          rayleigh_dissipation)
 from .neighbors import NeighborList, NeighborSearch, did_overflow, pairs_of

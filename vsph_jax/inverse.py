@@ -48,7 +48,7 @@ from .lagrangian import ArtificialViscosity as _AV
 from .lagrangian import MorrisViscosity, QuadraticEnergy, System, TaitEnergy
 from .neighbors import NeighborSearch
 from .particles import State
-from .rollout import MAX_REALLOCATIONS, RolloutError, Trajectory, _grow, check
+from .rollout import MAX_REALLOCATIONS, RolloutError, _grow, check
 
 __all__ = ["Parameter", "InitialPosition", "InitialVelocity", "WallVelocity", "Viscosity", "ArtificialViscosity",
            "Gravity", "BodyForce", "BulkModulus", "RestDensity", "SmoothingLength", "apply", "FitResult", "fit",
