@@ -228,6 +228,9 @@ def chart(args) -> dict:
         tgv_res, dam_res, factors, t_tgv, t_dam = [10, 14], [8, 10], [1.0, 2.0], 0.1, 0.1
     else:
         tgv_res, dam_res, factors, t_tgv, t_dam = [20, 30, 50], [10, 20, 30], [0.5, 1.0, 2.0, 4.0], 1.0, 0.6
+    # read (and refused) before any run; each method's dam-break errors are against its own finest run, so
+    # merged methods do not mix
+    kept = _kept_runs(args, "bench_chart.json", {"taylor_green": t_tgv, "dam_break": t_dam})
     runs = []
     for method in args.methods:
         for over in variants(method, "taylor_green") if "taylor_green" in args.cases else []:
@@ -258,20 +261,27 @@ def chart(args) -> dict:
                     "reference": {"resolution": ref["resolution"], "factor": ref["factor"]}}
                 r["front_vs_martin_moyce"] = dam_error_vs_martin_moyce(r)
             runs.extend(dam)
-    # each method's dam-break errors are against its own finest run, so merged methods do not mix
-    runs = _kept_runs(args, "bench_chart.json", {"taylor_green": t_tgv, "dam_break": t_dam}) + runs
-    return finish_chart(runs, args, t_tgv, t_dam)
+    return finish_chart(kept + runs, args, t_tgv, t_dam)
+
+
+def _stored_report(args, name: str, field: str, t_end) -> dict | None:
+    """With ``--merge``: the stored report ``OUT/name`` (None without one); refused, before any run, if its end
+    times (``field``) differ from this run's."""
+    path = args.out / name
+    if not (args.merge and path.exists()):
+        return None
+    old = json.loads(path.read_text())
+    if old[field] != t_end:
+        raise SystemExit(f"--merge: {path} ran to {old[field]}, this run to {t_end}; rerun everything")
+    return old
 
 
 def _kept_runs(args, name: str, t_end: dict) -> list:
     """With ``--merge``: the stored report ``OUT/name``'s runs of the other methods and of the cases not in
     ``--cases`` (rerun one method or one case only); refused if the stored report ran to other end times."""
-    path = args.out / name
-    if not (args.merge and path.exists()):
+    old = _stored_report(args, name, "t_end", t_end)
+    if old is None:
         return []
-    old = json.loads(path.read_text())
-    if old["t_end"] != t_end:
-        raise SystemExit(f"--merge: {path} ran to {old['t_end']}, this run to {t_end}; rerun every method")
     return [r for r in old["runs"] if r["method"] not in args.methods or r["case"] not in args.cases]
 
 
@@ -335,6 +345,7 @@ def stability(args) -> dict:
         dam_res, tgv_res, factors, t_dam, t_tgv = [8], [10], [1.0, 8.0], 0.1, 0.2
     else:
         dam_res, tgv_res, factors, t_dam, t_tgv = [10, 20, 30], [20, 30, 50], [0.5, 1.0, 2.0, 4.0, 8.0], 1.0, 10.0
+    kept = _kept_runs(args, "bench_stability.json", {"dam_break": t_dam, "taylor_green": t_tgv})  # before any run
     runs = []
     for method in args.methods:
         for case, res, t_end in (("dam_break", dam_res, t_dam), ("taylor_green", tgv_res, t_tgv)):
@@ -352,7 +363,6 @@ def stability(args) -> dict:
                         r["error_at_end"] = None if err is None else {"max_speed": err[0], "l2": err[1]}
                         runs.append(r)
                         _say(r)
-    kept = _kept_runs(args, "bench_stability.json", {"dam_break": t_dam, "taylor_green": t_tgv})
     methods = [m for m in ("wcsph", "isph") if m in args.methods or any(r["method"] == m for r in kept)]
     runs = kept + runs
     report = {"benchmark": "stability map", "machine": machine(), "dtype": args.dtype,
@@ -816,11 +826,7 @@ def peers(args) -> dict:
     if args.install:
         install_peers(PEERS_DIR)
     t_end = 0.2 if args.small else 1.0
-    path = args.out / "bench_peers.json"
-    old = json.loads(path.read_text()) if args.merge and path.exists() else None
-    if old is not None and old["t_end_dam_break"] != t_end:  # as _kept_runs refuses for chart and stability
-        raise SystemExit(f"--merge: {path} ran the dam break to {old['t_end_dam_break']}, this run to {t_end}; "
-                         "rerun every case")
+    old = _stored_report(args, "bench_peers.json", "t_end_dam_break", t_end)
     work = Path(args.work)
     results = {"splishsplash": [], "pysph": [], "vsph_jax": []}
     dam, tgv = "dam_break" in args.cases, "taylor_green" in args.cases
