@@ -46,11 +46,7 @@ class PairGeometry(eqx.Module):
 
 
 def pair_geometry(position: jax.Array, pairs: Pairs, space: Space, kernel: Kernel, h) -> PairGeometry:
-    xi = pairs.of_i(position)
-    xj = pairs.of_j(position)
-    d = position.shape[-1]
-    flat = jax.vmap(space.displacement)(xi.reshape(-1, d), xj.reshape(-1, d))
-    dx = flat.reshape(xi.shape)
+    dx = space.displacement(pairs.of_i(position), pairs.of_j(position))
     r = safe_norm(dx)
     mask = pairs.valid & (r < kernel.support * h)
     return PairGeometry(pairs=pairs, dx=dx, r=r, mask=mask, position=position)

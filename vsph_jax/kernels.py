@@ -22,16 +22,30 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-__all__ = ["Kernel", "CubicSpline", "WendlandC2", "safe_norm"]
+__all__ = ["Kernel", "CubicSpline", "WendlandC2", "safe_norm", "dot"]
 
 
-def safe_norm(x: jax.Array, axis: int = -1) -> jax.Array:
-    r"""Euclidean norm with a finite (zero) gradient at the origin.
+def dot(a: jax.Array, b: jax.Array) -> jax.Array:
+    """Sum of ``a * b`` over the last (spatial) axis, written out component by component.
+
+    XLA on this project's CPU reduces a minor axis of length 2 or 3 (``jnp.sum(..., axis=-1)``) an
+    order of magnitude slower than it adds the components: on (6519, 180, 2) float32 arrays
+    ``jnp.sum(x * x, -1)`` took 13 ms, ``x[..., 0]**2 + x[..., 1]**2`` 0.66 ms. Per-pair arrays
+    (N, K, d) therefore use this instead of the reduction.
+    """
+    out = a[..., 0] * b[..., 0]
+    for i in range(1, a.shape[-1]):
+        out = out + a[..., i] * b[..., i]
+    return out
+
+
+def safe_norm(x: jax.Array) -> jax.Array:
+    r"""Euclidean norm over the last axis with a finite (zero) gradient at the origin.
 
     The double-``where`` trick: the square root is never evaluated at zero, so
     reverse-mode autodiff does not produce ``0 * inf = NaN``.
     """
-    r2 = jnp.sum(x * x, axis=axis)
+    r2 = dot(x, x)
     positive = r2 > 0
     safe_r2 = jnp.where(positive, r2, jnp.ones_like(r2))
     return jnp.where(positive, jnp.sqrt(safe_r2), jnp.zeros_like(r2))

@@ -61,7 +61,7 @@ import jax
 import jax.numpy as jnp
 
 from .density import PairGeometry, density_from_geometry, pair_geometry
-from .kernels import Kernel
+from .kernels import Kernel, dot
 from .neighbors import Pairs, Space
 from .particles import Particles
 
@@ -225,10 +225,10 @@ class MorrisViscosity(Dissipation):
         hi = jnp.asarray(upper, x_f.dtype).reshape(shape)
         p = jnp.clip(x_w, lo, hi)
         out = x_w - p
-        d_w2 = jnp.sum(out * out, axis=-1)
+        d_w2 = dot(out, out)
         d_w = jnp.sqrt(jnp.where(d_w2 > 0, d_w2, 1.0))
         n = out / d_w[..., None]
-        d_f = jnp.sum((p - x_f) * n, axis=-1)
+        d_f = dot(p - x_f, n)
         ratio = jnp.where(d_w2 > 0, d_w, 0.0) / jnp.where(d_f > 0, d_f, 1.0)
         beta = jnp.where(d_f > 0, jnp.minimum(self.beta_max, 1.0 + ratio), self.beta_max)
         return jnp.where(fi != fj, beta, 1.0)
@@ -243,7 +243,7 @@ class MorrisViscosity(Dissipation):
         if self.no_slip and self.wall_box is not None:
             c_wall = self.wall_factor(geom, fi, fj)
         c = mm * self.viscosity * (rho_i + rho_j) / (rho_i * rho_j) * (-geom.r * dwdr) / (geom.r**2 + eta2) * c_wall
-        return 0.25 * jnp.sum(jnp.where(active, c * jnp.sum(v_ab * v_ab, axis=-1), 0.0))
+        return 0.25 * jnp.sum(jnp.where(active, c * dot(v_ab, v_ab), 0.0))
 
 
 class ArtificialViscosity(Dissipation):
@@ -266,7 +266,7 @@ class ArtificialViscosity(Dissipation):
         active = geom.mask & (fi | fj)
         safe_r = jnp.where(geom.r > 0, geom.r, 1.0)
         c = mm * self.alpha * self.sound_speed * model.h / rho_bar * (-dwdr / safe_r) / (geom.r**2 + eta2)
-        vx = jnp.minimum(jnp.sum(v_ab * geom.dx, axis=-1), 0.0)
+        vx = jnp.minimum(dot(v_ab, geom.dx), 0.0)
         return 0.25 * jnp.sum(jnp.where(active & (geom.r > 0), c * vx**2, 0.0))
 
 
@@ -457,8 +457,7 @@ def lagrangian(position, velocity, system: System, pairs: Pairs):
 
 def _step_velocity(x_n, x_next, system: System, dt):
     """v^{n+1/2} = (x_{n+1} - x_n) / dt with the minimum-image displacement."""
-    d = x_n.shape[-1]
-    return jax.vmap(system.space.displacement)(x_next.reshape(-1, d), x_n.reshape(-1, d)).reshape(x_n.shape) / dt
+    return system.space.displacement(x_next, x_n) / dt
 
 
 def discrete_lagrangian(x_n, x_next, system: System, pairs: Pairs, dt) -> jax.Array:

@@ -6,7 +6,13 @@ Contract:
       minimum-image displacements over an *extended* box: along a bounded axis the
       box is the domain plus the wall layers plus a gap wider than the neighbour
       cutoff, so no particle ever sees a periodic image across a bounded axis.
-      One code path serves periodic, bounded and mixed scenes.
+      One code path serves periodic, bounded and mixed scenes. The displacement itself is
+      written here, not jax-md's ``space.periodic`` (``mod(dR + L/2, L) - L/2`` on every
+      axis): along a bounded axis of the extended box the minimum image is the plain difference,
+      and along a periodic one ``dR - L round(dR / L)`` is the same image. Measured on SPlisHSPlasH's
+      dam break (6,519 particles, 45 pair slots, float32, this project's CPU on a slow day): jax-md's
+      form 5.7-7.0 ms for all pairs, the plain difference 0.7 ms, the rounded one 0.7 ms. The
+      neighbour list's metric uses the same function.
     * :class:`NeighborSearch` wraps ``partition.neighbor_list``. ``allocate`` runs
       outside ``jit``; ``update`` runs inside it and the returned list reports
       overflow through :func:`did_overflow`, which the driver checks after every
@@ -29,6 +35,8 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from .kernels import dot
 
 __all__ = [
     "Space",
@@ -54,6 +62,9 @@ def _jax_md():
     return partition, space
 
 FORMATS = ("dense", "sparse")
+# the pair contractions below are sums, not matrix products: keep them in the arrays' own precision on
+# accelerators whose default float32 matmul rounds its inputs (TF32); the CPU computes them exactly either way
+_EXACT = jax.lax.Precision.HIGHEST
 
 
 class Space(eqx.Module):
@@ -71,15 +82,20 @@ class Space(eqx.Module):
         return len(self.lower)
 
     def displacement(self, a: jax.Array, b: jax.Array) -> jax.Array:
-        """Minimum-image displacement a - b of two (d,) vectors, in their dtype.
+        """Minimum-image displacement a - b of arrays (..., d) (any matching shapes), in their dtype.
 
-        jax-md's ``space.periodic_displacement`` with the box cast to the positions'
-        dtype (the box built by ``space.periodic`` is float64 when x64 is enabled,
-        which would silently promote float32 runs).
+        The plain difference along bounded axes (the extended box holds no image there) and
+        ``dR - L round(dR / L)`` along periodic ones, with the box in the positions' dtype (a
+        float64 box under x64 would silently promote float32 runs). Its derivative is the
+        identity, as for jax-md's ``periodic_displacement``; see the module docstring for why
+        it is not that function.
         """
-        _, jmd_space = _jax_md()
-        side = jnp.asarray(self.box, a.dtype)
-        return jmd_space.periodic_displacement(side, jmd_space.pairwise_displacement(a, b))
+        d = a - b
+        if not any(self.periodic):
+            return d
+        side = self._row(self.box, d)
+        periodic = self._row(self.periodic, d, bool)
+        return jnp.where(periodic, d - side * jnp.round(d / side), d)
 
     def wrap(self, position: jax.Array) -> jax.Array:
         """Wrap coordinates into [lower, upper) along periodic axes only."""
@@ -139,8 +155,17 @@ def make_space(lower, upper, periodic, margin: float) -> Space:
     box = tuple(
         (hi - lo) if p else (hi - lo + 2.0 * margin) for lo, hi, p in zip(lower, upper, periodic)
     )
-    _, jmd_space = _jax_md()
-    displacement_fn, _ = jmd_space.periodic(jnp.asarray(box))
+    periodic_axes = np.asarray(periodic)
+
+    def displacement_fn(a, b, **unused):
+        """The neighbour list's metric in the internal box: :meth:`Space.displacement` over ``box``."""
+        d = a - b
+        if not periodic_axes.any():
+            return d
+        row = (1,) * (d.ndim - 1) + (d.shape[-1],)
+        side = jnp.asarray(box, d.dtype).reshape(row)
+        return jnp.where(periodic_axes.reshape(row), d - side * jnp.round(d / side), d)
+
     return Space(lower, upper, periodic, origin, box, displacement_fn)
 
 
@@ -161,8 +186,15 @@ class Pairs(eqx.Module):
         return self.i is None
 
     def of_i(self, a: jax.Array) -> jax.Array:
-        """Per-pair values of a per-particle array at the first index."""
+        """Per-pair values of a per-particle array at the first index.
+
+        Dense, for vectors (N, d): an outer product with ones, whose transpose (what reverse-mode
+        autodiff sums the pairs' cotangents with) is a contraction over the slots; a broadcast's
+        transpose is a reduction over the middle axis of (N, K, d), which XLA runs several times
+        slower on this CPU (see :meth:`sum_over_j`)."""
         if self.dense:
+            if a.ndim == 2:
+                return jnp.einsum("nd,k->nkd", a, jnp.ones(self.j.shape[1], a.dtype), precision=_EXACT)
             return jnp.broadcast_to(a[:, None], self.j.shape + a.shape[1:])
         return a[self.i]
 
@@ -171,8 +203,15 @@ class Pairs(eqx.Module):
         return a[self.j]
 
     def sum_over_j(self, values: jax.Array) -> jax.Array:
-        """Sum per-pair values onto the first particle of each pair (invalid pairs must be zeroed)."""
+        """Sum per-pair values onto the first particle of each pair (invalid pairs must be zeroed).
+
+        Dense, per-pair vectors (N, K, d): a contraction with ones over the slots. XLA on this CPU
+        runs ``jnp.sum(values, axis=1)`` of a computed (N, K, 2) array several times slower (SPlisHSPlasH's
+        dam break, 6,519 x 45 x 2, float32, slow day: ``sum(s[..., None] * g, 1)`` 5.2-6.7 ms,
+        ``einsum("nk,nkd->nd", s, g)`` 0.7-0.8 ms, the contraction of the product with ones 0.5-0.8 ms)."""
         if self.dense:
+            if values.ndim == 3:
+                return jnp.einsum("nkd,k->nd", values, jnp.ones(values.shape[1], values.dtype), precision=_EXACT)
             return jnp.sum(values, axis=1)
         return jax.ops.segment_sum(values, self.i, num_segments=self.n)
 
@@ -182,13 +221,13 @@ class Pairs(eqx.Module):
         Dense: one contraction (``einsum``), which XLA on this CPU runs 2-4 times faster than
         the same product written as a multiply and a row sum (see DensityJacobian)."""
         if self.dense:
-            return jnp.einsum("nkd,nkd->n", block, a[self.j])
+            return jnp.einsum("nkd,nkd->n", block, a[self.j], precision=_EXACT)
         return jax.ops.segment_sum(jnp.sum(block * a[self.j], axis=-1), self.i, num_segments=self.n)
 
     def scale_j(self, block: jax.Array, u: jax.Array) -> jax.Array:
         """sum_j block_ij u_j for per-pair vectors ``block`` (..., d) and per-particle ``u`` (N,)."""
         if self.dense:
-            return jnp.einsum("nkd,nk->nd", block, u[self.j])
+            return jnp.einsum("nkd,nk->nd", block, u[self.j], precision=_EXACT)
         return jax.ops.segment_sum(block * u[self.j][:, None], self.i, num_segments=self.n)
 
 
@@ -270,10 +309,56 @@ class NeighborSearch(eqx.Module):
             return self._fns.allocate(internal, extra_capacity=extra_capacity)
 
     def update(self, position: jax.Array, nbrs: NeighborList) -> NeighborList:
-        """Refresh the list (jittable); rebuilds only when a particle moved > skin/2."""
+        """Refresh the list (jittable); rebuilds only when a particle moved > skin/2.
+
+        A dense list with a cell list is rebuilt by :meth:`_rebuild_dense` (jax-md's cell list, one
+        distance pass, the pairs in jax-md's order); the rest by jax-md's own update.
+        """
         internal = self.space.internal(position)
+        if self.format == "dense" and nbrs.cell_list_fn is not None:
+            if self.skin == 0:
+                return self._rebuild_dense(internal, nbrs)
+            moved = self.space.displacement_fn(internal, nbrs.reference_position)
+            far = jnp.any(dot(moved, moved) > (0.5 * self.skin) ** 2)
+            return jax.lax.cond(far, lambda nb: self._rebuild_dense(internal, nb), lambda nb: nb, nbrs)
         with jax.numpy_rank_promotion("allow"):
             return self._fns.update(internal, nbrs)
+
+    def _rebuild_dense(self, internal: jax.Array, nbrs: NeighborList) -> NeighborList:
+        """jax-md's dense rebuild with its cell list, computing each candidate's distance once.
+
+        jax-md's own rebuild measures every candidate pair twice (once when it gathers the 3^d
+        cells' candidates, again when it prunes them) with its ``square_distance``, a reduction over
+        the spatial axis that XLA runs slowly on this CPU (see :func:`~vsph_jax.kernels.dot`). This
+        one gathers the same candidates in the same order (the cells of ``_neighboring_cells_arr``,
+        each cell's slots in turn), keeps those within ``cutoff + skin`` and compacts them with
+        jax-md's cumulative-sum scatter, so the list equals jax-md's. Measured on SPlisHSPlasH's dam
+        break (6,519 particles, float32, slow day): see README (Benchmarks).
+        """
+        partition, _ = _jax_md()
+        pec = partition.PartitionErrorCode
+        with jax.numpy_rank_promotion("allow"):  # jax-md relies on implicit rank promotion
+            cl = nbrs.cell_list_fn.update(internal, nbrs.cell_list_capacity)
+        n, dim = internal.shape
+        cap = cl.id_buffer.shape[dim]
+        buf_shape = cl.id_buffer.shape[:dim]
+        cells_per_side = jnp.asarray(buf_shape[::-1], jnp.int32).reshape(1, 1, dim)
+        shifts = np.stack(np.meshgrid(*([np.arange(-1, 2)] * dim), indexing="ij"), axis=-1).reshape(-1, dim)
+        cell = jnp.mod(cl.particle_cell_id[:, None, :] + jnp.asarray(shifts, jnp.int32)[None], cells_per_side)
+        hash_mult = np.cumprod([1] + [buf_shape[dim - i] for i in range(1, dim)])
+        cell_1d = jnp.sum(cell * jnp.asarray(hash_mult, jnp.int32).reshape(1, 1, dim), axis=2).reshape(-1)
+        ids = cl.id_buffer.reshape((-1, cap))[cell_1d].reshape(n, -1)
+        other = cl.position_buffer.reshape((-1, cap, dim))[cell_1d].reshape(n, -1, dim)
+        d = self.space.displacement_fn(internal[:, None, :], other)
+        r = self.cutoff + self.skin
+        ok = (dot(d, d) < r * r) & (ids < n) & (ids != jnp.arange(n, dtype=ids.dtype)[:, None])
+        k = nbrs.max_occupancy
+        count = jnp.cumsum(ok, axis=1)
+        slot = jnp.where(ok, jnp.minimum(count - 1, k), k)
+        idx = jnp.full((n, k + 1), n, nbrs.idx.dtype).at[jnp.arange(n)[:, None], slot].set(ids.astype(nbrs.idx.dtype))
+        err = nbrs.error.update(pec.CELL_LIST_OVERFLOW, cl.did_buffer_overflow)
+        err = err.update(pec.NEIGHBOR_LIST_OVERFLOW, jnp.max(count[:, -1]) > k)
+        return dataclasses.replace(nbrs, idx=idx[:, :k], reference_position=internal, error=err)
 
 
 def neighbor_search(

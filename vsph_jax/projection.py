@@ -98,6 +98,7 @@ from .density import DensityJacobian, density_from_geometry, density_jacobian, p
 from .diagnostics import step_stats
 from .lagrangian import (System, constraint_density, density, external_energy, fluid_pairs, kinetic_energy,
                          pressure_energy_of_density, rayleigh_dissipation)
+from .kernels import dot
 from .neighbors import NeighborList, NeighborSearch, did_overflow, pairs_of
 from .particles import State
 
@@ -258,7 +259,7 @@ def _diagonal(jac: DensityJacobian, weight, inv_mass, dt):
     with :math:`\partial\rho_a/\partial x_a = \sum_b m_b\nabla W_{ab}`,
     :math:`\partial\rho_a/\partial x_b = -m_b\nabla W_{ab}` (the blocks of G)."""
     pairs = jac.pairs
-    cross = pairs.sum_over_j(pairs.of_j(inv_mass) * jnp.sum(jac.block * jac.block, axis=-1))
+    cross = pairs.sum_over_j(pairs.of_j(inv_mass) * dot(jac.block, jac.block))
     total = inv_mass * jnp.sum(jac.row_sum * jac.row_sum, axis=-1) + cross
     return 0.5 * dt * weight**2 * total
 

@@ -41,6 +41,7 @@ import jax
 import jax.numpy as jnp
 
 from .density import pair_geometry
+from .kernels import dot
 
 __all__ = ["ParticleShifting"]
 
@@ -87,6 +88,6 @@ class ParticleShifting(eqx.Module):
         grad_w, vol_j = terms
         dr = self.displacement(position, rho, system, pairs, terms)
         dv = pairs.of_j(velocity) - pairs.of_i(velocity)
-        dr_dot_grad = jnp.sum(pairs.of_i(dr) * grad_w, axis=-1, keepdims=True)
+        dr_dot_grad = dot(pairs.of_i(dr), grad_w)[..., None]
         velocity = velocity + pairs.sum_over_j(vol_j * dv * dr_dot_grad)
         return system.space.shift(position, dr), velocity
