@@ -67,6 +67,15 @@ FORMATS = ("dense", "sparse")
 _EXACT = jax.lax.Precision.HIGHEST
 
 
+def _minimum_image(d: jax.Array, box, periodic) -> jax.Array:
+    """The minimum image of displacements ``d`` (..., dim) in the extended box (see the module docstring)."""
+    if not any(periodic):
+        return d
+    row = (1,) * (d.ndim - 1) + (d.shape[-1],)
+    side = jnp.asarray(box, d.dtype).reshape(row)
+    return jnp.where(np.asarray(periodic).reshape(row), d - side * jnp.round(d / side), d)
+
+
 class Space(eqx.Module):
     """Static description of the simulation box; see the module docstring."""
 
@@ -90,12 +99,7 @@ class Space(eqx.Module):
         identity, as for jax-md's ``periodic_displacement``; see the module docstring for why
         it is not that function.
         """
-        d = a - b
-        if not any(self.periodic):
-            return d
-        side = self._row(self.box, d)
-        periodic = self._row(self.periodic, d, bool)
-        return jnp.where(periodic, d - side * jnp.round(d / side), d)
+        return _minimum_image(a - b, self.box, self.periodic)
 
     def wrap(self, position: jax.Array) -> jax.Array:
         """Wrap coordinates into [lower, upper) along periodic axes only."""
@@ -155,16 +159,10 @@ def make_space(lower, upper, periodic, margin: float) -> Space:
     box = tuple(
         (hi - lo) if p else (hi - lo + 2.0 * margin) for lo, hi, p in zip(lower, upper, periodic)
     )
-    periodic_axes = np.asarray(periodic)
 
     def displacement_fn(a, b, **unused):
         """The neighbour list's metric in the internal box: :meth:`Space.displacement` over ``box``."""
-        d = a - b
-        if not periodic_axes.any():
-            return d
-        row = (1,) * (d.ndim - 1) + (d.shape[-1],)
-        side = jnp.asarray(box, d.dtype).reshape(row)
-        return jnp.where(periodic_axes.reshape(row), d - side * jnp.round(d / side), d)
+        return _minimum_image(a - b, box, periodic)
 
     return Space(lower, upper, periodic, origin, box, displacement_fn)
 
