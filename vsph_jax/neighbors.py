@@ -191,7 +191,7 @@ class Pairs(eqx.Module):
         transpose is a reduction over the middle axis of (N, K, d), which XLA runs several times
         slower on this CPU (see :meth:`sum_over_j`)."""
         if self.dense:
-            if a.ndim == 2:
+            if a.ndim == 2 and jnp.issubdtype(a.dtype, jnp.floating):
                 return jnp.einsum("nd,k->nkd", a, jnp.ones(self.j.shape[1], a.dtype), precision=_EXACT)
             return jnp.broadcast_to(a[:, None], self.j.shape + a.shape[1:])
         return a[self.i]
@@ -208,7 +208,7 @@ class Pairs(eqx.Module):
         dam break, 6,519 x 45 x 2, float32, slow day: ``sum(s[..., None] * g, 1)`` 5.2-6.7 ms,
         ``einsum("nk,nkd->nd", s, g)`` 0.7-0.8 ms, the contraction of the product with ones 0.5-0.8 ms)."""
         if self.dense:
-            if values.ndim == 3:
+            if values.ndim == 3 and jnp.issubdtype(values.dtype, jnp.floating):
                 return jnp.einsum("nkd,k->nd", values, jnp.ones(values.shape[1], values.dtype), precision=_EXACT)
             return jnp.sum(values, axis=1)
         return jax.ops.segment_sum(values, self.i, num_segments=self.n)
