@@ -28,7 +28,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .kernels import Kernel, safe_norm
+from .kernels import Kernel, dot, safe_norm
 from .neighbors import Pairs, Space
 
 __all__ = ["PairGeometry", "pair_geometry", "summation_density", "density_rate", "DensityJacobian",
@@ -113,7 +113,7 @@ class DensityJacobian(eqx.Module):
 
     def jvp(self, w: jax.Array) -> jax.Array:
         """G w: the density rate of the velocity field ``w`` (N, d)."""
-        return jnp.sum(self.row_sum * w, axis=-1) - self.pairs.dot_j(self.block, w)
+        return dot(self.row_sum, w) - self.pairs.dot_j(self.block, w)
 
     def vjp(self, u: jax.Array) -> jax.Array:
         """G^T u for per-particle values ``u`` (N,): the gradient of sum_a u_a rho_a."""

@@ -395,7 +395,7 @@ def discrete_lagrangian_fractional(x_n, x_next, pressure_half, system: System, p
 def kinetic_energy(velocity, particles: Particles) -> jax.Array:
     """K = 1/2 sum_a m_a |v_a|^2 over fluid particles (walls are prescribed)."""
     m = jnp.where(particles.fluid, particles.mass, 0.0)
-    return 0.5 * jnp.sum(m * jnp.sum(velocity * velocity, axis=-1))
+    return 0.5 * jnp.sum(m * dot(velocity, velocity))
 
 
 def external_energy(position, system: System) -> jax.Array:

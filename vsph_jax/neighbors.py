@@ -220,7 +220,7 @@ class Pairs(eqx.Module):
         the same product written as a multiply and a row sum (see DensityJacobian)."""
         if self.dense:
             return jnp.einsum("nkd,nkd->n", block, a[self.j], precision=_EXACT)
-        return jax.ops.segment_sum(jnp.sum(block * a[self.j], axis=-1), self.i, num_segments=self.n)
+        return jax.ops.segment_sum(dot(block, a[self.j]), self.i, num_segments=self.n)
 
     def scale_j(self, block: jax.Array, u: jax.Array) -> jax.Array:
         """sum_j block_ij u_j for per-pair vectors ``block`` (..., d) and per-particle ``u`` (N,)."""

@@ -260,7 +260,7 @@ def _diagonal(jac: DensityJacobian, weight, inv_mass, dt):
     :math:`\partial\rho_a/\partial x_b = -m_b\nabla W_{ab}` (the blocks of G)."""
     pairs = jac.pairs
     cross = pairs.sum_over_j(pairs.of_j(inv_mass) * dot(jac.block, jac.block))
-    total = inv_mass * jnp.sum(jac.row_sum * jac.row_sum, axis=-1) + cross
+    total = inv_mass * dot(jac.row_sum, jac.row_sum) + cross
     return 0.5 * dt * weight**2 * total
 
 

@@ -78,7 +78,7 @@ class ParticleShifting(eqx.Module):
         grad_c = pairs.sum_over_j(vol_j * grad_w)
         dr = -self.coefficient * model.h**2 * grad_c
         cap = self.max_fraction * model.h
-        norm = jnp.sqrt(jnp.sum(dr * dr, axis=-1, keepdims=True))
+        norm = jnp.sqrt(dot(dr, dr))[..., None]
         dr = jnp.where(norm > cap, dr * cap / jnp.where(norm > 0, norm, 1.0), dr)
         return jnp.where(system.particles.fluid[:, None], dr, 0.0)
 
