@@ -28,7 +28,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .kernels import Kernel, dot, safe_norm
+from .kernels import Kernel, safe_norm
 from .neighbors import Pairs, Space
 
 __all__ = ["PairGeometry", "pair_geometry", "summation_density", "density_rate", "DensityJacobian",
@@ -95,34 +95,67 @@ class DensityJacobian(eqx.Module):
     whose gradient in :math:`x_k` is :math:`m_k\nabla W_{kb} = (m_k/m_b)\,\mathbf{g}_{kb}`; it needs a
     *symmetric* pair list (pair (b, k) is listed whenever (k, b) is, with the same mask: jax-md's
     dense and sparse formats, one cutoff for all particles). Both products are then gathers and
-    row contractions (:meth:`Pairs.dot_j`, :meth:`Pairs.scale_j`); ``jax.vjp`` of the density would
-    transpose the gathers into scatters. Measured at SPlisHSPlasH's dam break (6,519 particles,
-    dense list, float32, this project's CPU, 20 applications in a scan): G w 0.34 ms and G^T u
-    0.53 ms, against 1.8 and 1.6 ms for ``jax.linearize`` of the density and
-    ``jax.linear_transpose`` of it. ``tests/test_density.py`` checks both products against
-    ``jax.jvp`` / ``jax.vjp`` of the density to round-off.
+    row sums (:meth:`Pairs.dot_j`, :meth:`Pairs.scale_j`); ``jax.vjp`` of the density would
+    transpose the gathers into scatters. The blocks are stored *component-major*, shape (d, ...pairs)
+    (dense: (d, N, K)), so each product gathers scalars and sums rows over the minor axis: on this
+    project's CPU twice as fast as pair-major (..., d) blocks (:meth:`Pairs.dot_j`). Measured at
+    SPlisHSPlasH's dam break (6,519 particles, dense list, float32, 20 applications in a scan), with
+    pair-major blocks: G w 0.34 ms and G^T u 0.53 ms, against 1.8 and 1.6 ms for ``jax.linearize``
+    of the density and ``jax.linear_transpose`` of it. ``tests/test_density.py`` checks both products
+    against ``jax.jvp`` / ``jax.vjp`` of the density to round-off.
 
     ``live``: pairs that count (the rest, e.g. wall-wall pairs in the projection's
     :func:`~vsph_jax.lagrangian.constraint_density`, have zero blocks).
     """
 
-    block: jax.Array    # g_ab = m_b grad W(x_a - x_b), zero for masked pairs; (..., d) per pair
-    row_sum: jax.Array  # s_a = sum_b g_ab, (N, d)
+    block: jax.Array    # g_ab = m_b grad W(x_a - x_b), zero for masked pairs; component-major (d, ...pairs)
+    row_sum: jax.Array  # s_a = sum_b g_ab, component-major (d, N)
     mass: jax.Array     # m per particle
     pairs: Pairs
 
     def jvp(self, w: jax.Array) -> jax.Array:
         """G w: the density rate of the velocity field ``w`` (N, d)."""
-        return dot(self.row_sum, w) - self.pairs.dot_j(self.block, w)
+        return self.jvp_components([w[:, c] for c in range(w.shape[-1])])
 
     def vjp(self, u: jax.Array) -> jax.Array:
-        """G^T u for per-particle values ``u`` (N,): the gradient of sum_a u_a rho_a."""
-        return u[:, None] * self.row_sum + self.mass[:, None] * self.pairs.scale_j(self.block, u / self.mass)
+        """G^T u for per-particle values ``u`` (N,): the gradient of sum_a u_a rho_a, (N, d)."""
+        return jnp.stack(self.vjp_components(u), axis=-1)
+
+    def jvp_components(self, w) -> jax.Array:
+        """G w for a field given by its d components (each (N,)): the form the CG iterations use."""
+        out = self.row_sum[0] * w[0]
+        for c in range(1, len(w)):
+            out = out + self.row_sum[c] * w[c]
+        return out - self.pairs.dot_j(self.block, w)
+
+    def vjp_components(self, u: jax.Array) -> tuple:
+        """G^T u as its d components (each (N,))."""
+        scaled = self.pairs.scale_j(self.block, u / self.mass)
+        return tuple(u * s + self.mass * g for s, g in zip(self.row_sum, scaled))
+
+    def block_norm2(self) -> jax.Array:
+        """|g_ab|^2 per pair (the components added: see :func:`~vsph_jax.kernels.dot`)."""
+        out = self.block[0] ** 2
+        for c in range(1, self.block.shape[0]):
+            out = out + self.block[c] ** 2
+        return out
+
+    def row_norm2(self) -> jax.Array:
+        """|s_a|^2 per particle."""
+        out = self.row_sum[0] ** 2
+        for c in range(1, self.row_sum.shape[0]):
+            out = out + self.row_sum[c] ** 2
+        return out
 
 
 def density_jacobian(geom: PairGeometry, mass, kernel: Kernel, h, live=None) -> DensityJacobian:
     """The :class:`DensityJacobian` at ``geom``'s configuration; ``live`` masks pairs that count."""
     pairs = geom.pairs
     mask = geom.mask if live is None else geom.mask & live
-    block = jnp.where(mask[..., None], pairs.of_j(mass)[..., None] * kernel.gradient(geom.dx, h), 0.0)
-    return DensityJacobian(block=block, row_sum=pairs.sum_over_j(block), mass=mass, pairs=pairs)
+    # m_b W'(r)/r per pair, then one component of x_a - x_b at a time (component-major, no transpose)
+    r = geom.r
+    positive = mask & (r > 0)
+    radial = jnp.where(positive, pairs.of_j(mass) * kernel.dw_dr(r, h) / jnp.where(positive, r, 1.0), 0.0)
+    block = jnp.stack([radial * geom.dx[..., c] for c in range(geom.dx.shape[-1])], axis=0)
+    row_sum = jnp.stack([pairs.sum_over_j(b) for b in block], axis=0)
+    return DensityJacobian(block=block, row_sum=row_sum, mass=mass, pairs=pairs)

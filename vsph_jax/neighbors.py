@@ -213,20 +213,27 @@ class Pairs(eqx.Module):
             return jnp.sum(values, axis=1)
         return jax.ops.segment_sum(values, self.i, num_segments=self.n)
 
-    def dot_j(self, block: jax.Array, a: jax.Array) -> jax.Array:
-        """sum_j block_ij . a_j for per-pair vectors ``block`` (..., d) and per-particle ``a`` (N, d).
+    def dot_j(self, block: jax.Array, a) -> jax.Array:
+        """sum_j block_ij . a_j for *component-major* per-pair vectors ``block`` (d, ...pairs) and a
+        per-particle vector field given by its d components ``a`` (a sequence of (N,) arrays).
 
-        Dense: one contraction (``einsum``), which XLA on this CPU runs 2-4 times faster than
-        the same product written as a multiply and a row sum (see DensityJacobian)."""
-        if self.dense:
-            return jnp.einsum("nkd,nkd->n", block, a[self.j], precision=_EXACT)
-        return jax.ops.segment_sum(dot(block, a[self.j]), self.i, num_segments=self.n)
+        Component-major, so that every product is a gather of scalars, a multiply and a row sum over
+        the pairs' last axis (dense: the slots). XLA on this CPU runs that form about two times faster
+        than pair-major (..., d) blocks with a contraction (``einsum("nkd,nkd->n")``) and the vector
+        gather ``a[j]``, and gathering the columns of an (N, d) array (``a[:, c][j]``) lost most of the
+        gain (SPlisHSPlasH's dam break, 6,519 x 48 slots, float32, 20 pressure-operator applications in a
+        loop: 2.2 ms per application with components throughout, 4.0-4.4 ms with pair-major blocks or
+        with the (N, d) columns gathered)."""
+        terms = block[0] * self.of_j(a[0])
+        for c in range(1, block.shape[0]):
+            terms = terms + block[c] * self.of_j(a[c])
+        return self.sum_over_j(terms)
 
-    def scale_j(self, block: jax.Array, u: jax.Array) -> jax.Array:
-        """sum_j block_ij u_j for per-pair vectors ``block`` (..., d) and per-particle ``u`` (N,)."""
-        if self.dense:
-            return jnp.einsum("nkd,nk->nd", block, u[self.j], precision=_EXACT)
-        return jax.ops.segment_sum(block * u[self.j][:, None], self.i, num_segments=self.n)
+    def scale_j(self, block: jax.Array, u: jax.Array) -> tuple:
+        """sum_j block_ij u_j for component-major ``block`` (d, ...pairs) (see :meth:`dot_j`) and
+        per-particle ``u`` (N,): its d components, each (N,)."""
+        uj = self.of_j(u)
+        return tuple(self.sum_over_j(block[c] * uj) for c in range(block.shape[0]))
 
 
 def pairs_of(nbrs: NeighborList) -> Pairs:

@@ -98,7 +98,6 @@ from .density import DensityJacobian, density_from_geometry, density_jacobian, p
 from .diagnostics import step_stats
 from .lagrangian import (System, constraint_density, density, external_energy, fluid_pairs, kinetic_energy,
                          pressure_energy_of_density, rayleigh_dissipation)
-from .kernels import dot
 from .neighbors import NeighborList, NeighborSearch, did_overflow, pairs_of
 from .particles import State
 
@@ -231,13 +230,16 @@ class PressureSystem(eqx.Module):
         return -self.inv_mass[:, None] * self.jacobian.vjp(self.weight * dp)
 
     def _particle_operator(self, dp):
-        a = -0.5 * self.dt * self.weight * self.density_rate(self.pressure_acceleration(dp))
+        # component by component (DensityJacobian.jvp_components): -dt/2 D_w G M^{-1} G^T D_w dP + L dP
+        accel = [-self.inv_mass * g for g in self.jacobian.vjp_components(self.weight * dp)]
+        a = -0.5 * self.dt * self.weight * self.jacobian.jvp_components(accel)
         return a + self.stabilization(dp)
 
     def stabilization(self, dp):
         """L dP = sum_b beta_ab (dP_a - dP_b): a compact pressure Laplacian (symmetric, PSD, zero on
         constant and linear fields in the bulk) that penalises the checkerboard modes of A."""
-        return dp * self.stab_row - self.jacobian.pairs.dot_j(self.stab_w[..., None], dp[:, None])
+        pairs = self.jacobian.pairs
+        return dp * self.stab_row - pairs.sum_over_j(self.stab_w * pairs.of_j(dp))
 
     def jacobi_diagonal(self):
         """The Jacobi preconditioner's diagonal on the constrained unknowns (zero elsewhere)."""
@@ -259,8 +261,8 @@ def _diagonal(jac: DensityJacobian, weight, inv_mass, dt):
     with :math:`\partial\rho_a/\partial x_a = \sum_b m_b\nabla W_{ab}`,
     :math:`\partial\rho_a/\partial x_b = -m_b\nabla W_{ab}` (the blocks of G)."""
     pairs = jac.pairs
-    cross = pairs.sum_over_j(pairs.of_j(inv_mass) * dot(jac.block, jac.block))
-    total = inv_mass * dot(jac.row_sum, jac.row_sum) + cross
+    cross = pairs.sum_over_j(pairs.of_j(inv_mass) * jac.block_norm2())
+    total = inv_mass * jac.row_norm2() + cross
     return 0.5 * dt * weight**2 * total
 
 
