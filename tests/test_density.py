@@ -1,5 +1,7 @@
 """Summation density (eq. 4) and its rate (eq. 35) against independent computations."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -8,7 +10,7 @@ import pytest
 from vsph_jax import boundaries
 from vsph_jax.density import density_jacobian, density_rate, pair_geometry, summation_density
 from vsph_jax.kernels import CubicSpline, WendlandC2
-from vsph_jax.neighbors import make_space, neighbor_search, pairs_of
+from vsph_jax.neighbors import did_overflow, make_space, neighbor_search, pairs_of
 
 import reference
 
@@ -121,3 +123,36 @@ def test_density_jacobian_equals_autodiff(dim, fmt):
         np.testing.assert_allclose(np.asarray(jac.vjp(u)), np.asarray(gtu), rtol=0,
                                    atol=1e-12 * float(jnp.abs(gtu).max()))
     assert float(jnp.abs(gtu).max()) > 0 and bool(jnp.any(~live & geom.mask))  # the mask removed some pairs
+
+
+@pytest.mark.parametrize("dim, periodic", [(2, (True, True)), (2, (True, False)), (3, (False, True, False))])
+def test_dense_rebuild_equals_jax_md(dim, periodic):
+    """NeighborSearch._rebuild_dense (one distance pass) gives jax-md's pairs in jax-md's order, and both flag an
+    overflow when the capacity is cut: a jax-md upgrade that changes its cell order or compaction shows here."""
+
+    rng = np.random.default_rng(7)
+    n_side = 12 if dim == 2 else 10  # jax-md's cell list needs a box of 3 (cutoff + skin)
+    L = 1.0
+    dx = L / n_side
+    pos = boundaries.lattice([0.0] * dim, [L] * dim, dx)
+    space = make_space([0.0] * dim, [L] * dim, list(periodic), margin=0.0 if all(periodic) else 0.3)
+    h = 1.3 * dx
+    search = neighbor_search(space, 2 * h, 0.3 * h, format="dense")
+    x0 = jnp.asarray(pos)
+    nbrs = search.allocate(x0)
+    assert nbrs.cell_list_fn is not None  # the cell-list path is the one rebuilt by hand
+    x1 = space.wrap(x0 + jnp.asarray(rng.normal(scale=0.3 * dx, size=pos.shape)))  # some moved beyond skin / 2
+    internal = space.internal(x1)
+    ours = search._rebuild_dense(internal, nbrs)
+    with jax.numpy_rank_promotion("allow"):
+        theirs = search._fns.update(internal, nbrs)
+    assert not bool(did_overflow(ours)) and not bool(did_overflow(theirs))
+    np.testing.assert_array_equal(np.asarray(ours.idx), np.asarray(theirs.idx))
+    np.testing.assert_array_equal(np.asarray(ours.reference_position), np.asarray(theirs.reference_position))
+    np.testing.assert_array_equal(np.asarray(search.update(x1, nbrs).idx), np.asarray(theirs.idx))  # via update
+    # cut the capacity below the occupancy: both must report the overflow (never silently drop pairs)
+    k = int(np.max(np.sum(np.asarray(theirs.idx) < pos.shape[0], axis=1)))
+    small = dataclasses.replace(nbrs, idx=nbrs.idx[:, : k - 2], max_occupancy=k - 2)
+    assert bool(did_overflow(search._rebuild_dense(internal, small)))
+    with jax.numpy_rank_promotion("allow"):
+        assert bool(did_overflow(search._fns.update(internal, small)))

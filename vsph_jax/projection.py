@@ -571,18 +571,18 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
                 rhs = rhs + (1.0 + theta) * density_feedback / dt * ps.restrict(ps.weight * err)
             return rhs
 
-        def velocity_increment(ps, rhs, start=None):
-            """The solve of eq. (41); ``start``: where CG starts (default: zero for the increment, the last
-            step's pressure for the whole pressure)."""
+        def velocity_increment(ps, rhs):
+            """The solve of eq. (41) for the constrained set of ``ps``."""
             known, no_dirichlet, solve = solver_for(ps)
-            if incremental:  # Chorin's form drops P^{n-1/2}: its Dirichlet values are all zero
+            if incremental:
                 rhs = rhs - ps.apply_from(known)
-            if start is None and not incremental:
-                # the whole pressure: CG starts from the last step's (P^{n-1/2} = that step's dP) by solving
-                # for the difference; from zero, float32 CG stalled at 1.01e-3 > tol on the 4,851-particle
-                # dam break (the whole hydrostatic pressure each step)
-                start = state.pressure_half
-            y, info = solve(rhs) if start is None else solve(rhs, guess=jnp.where(ps.constrained, start, 0.0))
+                y, info = solve(rhs)
+                return y + known, info, no_dirichlet
+            # Chorin's form drops P^{n-1/2}, so its Dirichlet values are all zero (nothing to move to the rhs).
+            # The whole pressure: CG starts from the last step's (P^{n-1/2} = that step's dP) by solving for
+            # the difference; from zero, float32 CG stalled at 1.01e-3 > tol on the 4,851-particle dam break
+            # (the whole hydrostatic pressure each step)
+            y, info = solve(rhs, guess=jnp.where(ps.constrained, state.pressure_half, 0.0))
             return y + known, info, no_dirichlet
 
         if constraint == "velocity":
@@ -594,14 +594,12 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
                 # again; the mask is discrete, so gradients treat it as a constant
                 release = ps.constrained & ~particles.fluid & (p_old + dp < 0)
                 ps_released = eqx.tree_at(lambda s: s.constrained, ps, ps.constrained & ~release)
-                # the second solve starts from the first one's solution on the unknowns that keep their
-                # constraint (it differs from it near the released walls only) and reuses its rhs. SPlisHSPlasH's
-                # dam break (6,519 particles, t = 0.3 s, standard form, float32) releases wall unknowns in most
-                # steps: from the last step's pressure the second CG loop took 17 ms of CPU time a step (profiler
-                # trace), from the first solution under 0.1 ms; the whole step 0.70-0.78 of its time before
-                # (four runs each in turn, 2026-12-17)
-                dp, info, no_dirichlet = jax.lax.cond(jnp.any(release),
-                                                      lambda: velocity_increment(ps_released, rhs, start=dp),
+                # the second solve reuses the first one's rhs (the same vector) but not its solution as a
+                # start: from it CG stopped at once (the global residual already met tol, the fluid next to the
+                # released walls was not solved again) and on SPlisHSPlasH's dam break (6,519 particles, float32,
+                # 2026-12-17) the paper's form then failed at t = 0.25 s instead of 0.90 s; on PySPH's the paper's
+                # form at 0.36 s instead of 0.74 s and the standard form at 0.73 s instead of reaching t = 1 s
+                dp, info, no_dirichlet = jax.lax.cond(jnp.any(release), lambda: velocity_increment(ps_released, rhs),
                                                       lambda: (dp, info, no_dirichlet))
         else:
             known, no_dirichlet, solve = solver_for(ps)
