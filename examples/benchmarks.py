@@ -433,8 +433,6 @@ def _measure_throughput(method: str, n: int, dim: int, steps: int, repeats: int,
 
     from vsph_jax import driver, scenes
     from vsph_jax.neighbors import neighbor_search
-    from vsph_jax.projection import ConjugateGradient
-
     name = "dam_break" if dim == 2 else "dam_break_3d"
     scene = scenes.apply_overrides(scenes.preset(name), {"dx": str(1.0 / n)})
     setup = scenes.build(scene, dtype=getattr(jnp, dtype), method=method)
@@ -474,20 +472,7 @@ def _measure_throughput(method: str, n: int, dim: int, steps: int, repeats: int,
     cg = None
     if method == "isph":
         # a separate pass with the operator counting its applications (host callback: not timed)
-        def count():
-            _Counter.calls += 1
-
-        class Counting(ConjugateGradient):
-            def solve(self, operator, rhs, diagonal, n_, scale):
-                def op(v):
-                    jax.debug.callback(count)
-                    return operator(v)
-
-                return super().solve(op, rhs, diagonal, n_, scale)
-
-        tol = 1e-6 if dtype == "float64" else 1e-3
-        reg = 1e-10 if dtype == "float64" else 1e-6
-        _, counted = build({"solver": Counting(tol=tol, regularization=reg)})
+        _, counted = build({"solver": counting_solver(dtype)})
         _Counter.calls = 0
         out = counted(state, nbrs, system, dt)
         jax.block_until_ready(out[0].position)
@@ -585,14 +570,40 @@ def _plot_throughput(report, path):
     fig.savefig(path, dpi=110)
 
 
+def counting_solver(dtype: str):
+    """The projection's default CG (its float32 / float64 tolerance) with its operator counting its applications
+    in ``_Counter.calls`` (a host callback: for counting passes only, never timed ones)."""
+    import jax
+
+    from vsph_jax.projection import ConjugateGradient
+
+    def count():
+        _Counter.calls += 1
+
+    class Counting(ConjugateGradient):
+        def solve(self, operator, rhs, diagonal, n_, scale):
+            def op(v):
+                jax.debug.callback(count)
+                return operator(v)
+
+            return super().solve(op, rhs, diagonal, n_, scale)
+
+    return Counting(tol=1e-6 if dtype == "float64" else 1e-3, regularization=1e-10 if dtype == "float64" else 1e-6)
+
+
 # ----------------------------------------------------------------------------------------------- profile
 def profile(args) -> dict:
-    """Where a projection step's time goes, at SPlisHSPlasH's dam break (4,851 fluid particles), t = 0.3 s.
+    """Where a projection step's time goes, at SPlisHSPlasH's dam break (4,851 fluid particles), t = 0.3 s, in the
+    standard form (``projection = "standard"``, the scene's unilateral walls: the form that reaches t = 1 s there).
 
     Each part is its own jitted function, timed as the median of repeats; parts that need the pressure
-    system build it inside and the build's time is subtracted. The CG time is the solve of the step's
-    right-hand side without its free-surface (Dirichlet) part, at the step's tolerance and scale;
-    'whole step' is one whole step, timed the same way.
+    system build it inside and the build's time is subtracted. 'CG solve from zero' solves the paper's-form
+    right-hand side without its free-surface (Dirichlet) part from zero, at the step's tolerance and scale (a
+    measure of the solver, not of the step, whose CG starts from the last step's pressure); 'whole step' is one
+    whole step, timed the same way, with a list that needs no rebuild, 'whole step with its rebuild' the same step
+    with the state's own list (which must be rebuilt: every other step from t ~ 0.3 s in this run), and 'operator applications a step' counts, in a separate pass, those of the
+    step's solves (both, where unilateral walls release some: the CG iterations, the initial and the true
+    residual).
     """
     import jax
     import jax.numpy as jnp
@@ -602,7 +613,7 @@ def profile(args) -> dict:
     from vsph_jax.lagrangian import rayleigh_dissipation
     from vsph_jax.neighbors import neighbor_search, pairs_of
 
-    scene = _scene("dam_break_splishsplash", None, 1.0)
+    scene = _scene("dam_break_splishsplash", None, 1.0, STANDARD)
     if args.small:
         scene = scenes.apply_overrides(scene, {"dx": "0.1"})
     setup = scenes.build(scene, dtype=getattr(jnp, args.dtype), method="isph")
@@ -611,7 +622,7 @@ def profile(args) -> dict:
     for fmt in ("dense", "sparse"):
         search = neighbor_search(system.space, setup.cutoff, setup.skin, format=fmt)
         nbrs = search.allocate(setup.state.position)
-        init, step = driver.make_step("isph", search)
+        init, step = driver.make_step("isph", search, scene.projection_options)
         state, _ = jax.jit(init)(setup.state, nbrs, system, dt)
         warm = 30 if args.small else 300
         state, nbrs, _ = driver.chunk_function(step, warm)(state, nbrs, system, dt)
@@ -658,9 +669,12 @@ def profile(args) -> dict:
             ps = ps_of(x, nb)
             return jax.lax.fori_loop(0, 20, lambda i, y: ps.rho + 1e-3 * ps.apply(y), ps.rho)
 
+        fresh = dataclasses.replace(nbrs, reference_position=system.space.internal(x))
         build = timed(system_build, x, nbrs)
         parts = {
-            "neighbour update": timed(lambda x, nb: search.update(x, nb).idx, x, nbrs),
+            # the list as just rebuilt at x (this state's own list needs a rebuild: its reference positions are
+            # those of an earlier step), so that the update finds nothing to do
+            "neighbour update": timed(lambda x, nb: search.update(x, nb).idx, x, fresh),
             # the same update when the list must be rebuilt (its reference positions moved beyond skin / 2):
             # every other step of this run from t ~ 0.3 s, where the fastest particles move ~ skin / 2 per step
             "neighbour rebuild": timed(lambda x, nb: search.update(x, nb).idx, x, dataclasses.replace(
@@ -671,9 +685,14 @@ def profile(args) -> dict:
             "of which Rayleigh viscosity": timed(lambda x, nb: jax.grad(rayleigh_dissipation, argnums=1)(
                 x, v, system, pairs_of(nb), ps_of(x, nb).rho), x, nbrs) - timed(lambda x, nb: ps_of(x, nb).rho, x, nbrs),
             "one operator application": (timed(one_apply, x, nbrs) - build) / 20,
-            "CG solve": timed(with_cg, x, nbrs) - timed(lambda x, nb: rhs_of(ps_of(x, nb), x, nb), x, nbrs),
-            "whole step": timed(lambda s, nb: step(s, nb, system, dt)[0].position, state, nbrs),
+            "CG solve from zero": timed(with_cg, x, nbrs) - timed(lambda x, nb: rhs_of(ps_of(x, nb), x, nb), x, nbrs),
+            "whole step": timed(lambda s, nb: step(s, nb, system, dt), state, fresh),
+            "whole step with its rebuild": timed(lambda s, nb: step(s, nb, system, dt), state, nbrs),
         }
+        _, counted = driver.make_step("isph", search, scene.projection_options | {"solver": counting_solver(args.dtype)})
+        _Counter.calls = 0
+        jax.block_until_ready(jax.jit(counted)(state, nbrs, system, dt)[0].position)
+        parts["operator applications a step"] = _Counter.calls
         rows[fmt] = parts
         print(fmt, json.dumps(parts, indent=1), flush=True)
     report = {"benchmark": "projection step profile", "machine": machine(), "dtype": args.dtype,
@@ -681,12 +700,13 @@ def profile(args) -> dict:
               "state_time_s": float(state.time), "ms": rows}
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(8, 3.5))
-    names = [k for k in rows["dense"] if k != "whole step"]
+    names = [k for k in rows["dense"] if k not in ("whole step", "whole step with its rebuild",
+                                                   "operator applications a step")]
     for i, fmt in enumerate(("dense", "sparse")):
         ax.barh([j + 0.4 * i for j in range(len(names))], [rows[fmt][k] for k in names], height=0.4, label=fmt)
     ax.set_yticks([j + 0.2 for j in range(len(names))], [n[:48] for n in names], fontsize=7)
     ax.set(xlabel="ms", title=f"projection step at {setup.n_fluid} fluid particles (whole step: "
-                              f"{rows['dense']['whole step']:.0f} ms dense, {rows['sparse']['whole step']:.0f} ms sparse)")
+                              f"{rows['dense']['whole step']:.0f} ms dense, {rows['sparse']['whole step']:.0f} ms sparse, without a rebuild)")
     ax.title.set_fontsize(8)
     ax.legend(fontsize=7)
     fig.tight_layout()
