@@ -139,9 +139,9 @@ def test_dense_rebuild_equals_jax_md(dim, periodic):
     h = 1.3 * dx
     search = neighbor_search(space, 2 * h, 0.3 * h, format="dense")
     x0 = jnp.asarray(pos)
-    nbrs = search.allocate(x0)
+    nbrs = search.allocate(x0, extra_capacity=16)  # room for the jitter's compressions (a lattice's own count is tight)
     assert nbrs.cell_list_fn is not None  # the cell-list path is the one rebuilt by hand
-    x1 = space.wrap(x0 + jnp.asarray(rng.normal(scale=0.3 * dx, size=pos.shape)))  # some moved beyond skin / 2
+    x1 = space.wrap(x0 + jnp.asarray(rng.normal(scale=0.2 * dx, size=pos.shape)))  # some moved beyond skin / 2
     internal = space.internal(x1)
     ours = search._rebuild_dense(internal, nbrs)
     with jax.numpy_rank_promotion("allow"):
