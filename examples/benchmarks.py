@@ -571,11 +571,12 @@ def _plot_throughput(report, path):
 
 
 def counting_solver(dtype: str):
-    """The projection's default CG (its float32 / float64 tolerance) with its operator counting its applications
+    """The projection's default CG (``projection.default_solver``) with its operator counting its applications
     in ``_Counter.calls`` (a host callback: for counting passes only, never timed ones)."""
     import jax
+    import jax.numpy as jnp
 
-    from vsph_jax.projection import ConjugateGradient
+    from vsph_jax.projection import ConjugateGradient, default_solver
 
     def count():
         _Counter.calls += 1
@@ -588,7 +589,8 @@ def counting_solver(dtype: str):
 
             return super().solve(op, rhs, diagonal, n_, scale)
 
-    return Counting(tol=1e-6 if dtype == "float64" else 1e-3, regularization=1e-10 if dtype == "float64" else 1e-6)
+    default = default_solver(getattr(jnp, dtype))
+    return Counting(**{f.name: getattr(default, f.name) for f in dataclasses.fields(default)})
 
 
 # ----------------------------------------------------------------------------------------------- profile
@@ -601,9 +603,9 @@ def profile(args) -> dict:
     right-hand side without its free-surface (Dirichlet) part from zero, at the step's tolerance and scale (a
     measure of the solver, not of the step, whose CG starts from the last step's pressure); 'whole step' is one
     whole step, timed the same way, with a list that needs no rebuild, 'whole step with its rebuild' the same step
-    with the state's own list (which must be rebuilt: every other step from t ~ 0.3 s in this run), and 'operator applications a step' counts, in a separate pass, those of the
-    step's solves (both, where unilateral walls release some: the CG iterations, the initial and the true
-    residual).
+    with the state's own list (which must be rebuilt: every other step from t ~ 0.3 s in this run), and 'operator
+    applications a step' counts, in a separate pass, those of the step's solves (both, where unilateral walls
+    release some: the CG iterations, the initial and the true residual).
     """
     import jax
     import jax.numpy as jnp
@@ -661,7 +663,7 @@ def profile(args) -> dict:
         def with_cg(x, nb):
             ps = ps_of(x, nb)
             b, scale = rhs_of(ps, x, nb, with_scale=True)
-            y, info = P.ConjugateGradient(tol=1e-3 if args.dtype == "float32" else 1e-6).solve(
+            y, info = P.default_solver(getattr(jnp, args.dtype)).solve(
                 ps.apply, jnp.where(ps.constrained, b, 0.0), ps.jacobi_diagonal(), b.shape[0], scale)
             return y, info.residual
 

@@ -134,18 +134,20 @@ class DensityJacobian(eqx.Module):
         return tuple(u * s + self.mass * g for s, g in zip(self.row_sum, scaled))
 
     def block_norm2(self) -> jax.Array:
-        """|g_ab|^2 per pair (the components added: see :func:`~vsph_jax.kernels.dot`)."""
-        out = self.block[0] ** 2
-        for c in range(1, self.block.shape[0]):
-            out = out + self.block[c] ** 2
-        return out
+        """|g_ab|^2 per pair."""
+        return _norm2(self.block)
 
     def row_norm2(self) -> jax.Array:
         """|s_a|^2 per particle."""
-        out = self.row_sum[0] ** 2
-        for c in range(1, self.row_sum.shape[0]):
-            out = out + self.row_sum[c] ** 2
-        return out
+        return _norm2(self.row_sum)
+
+
+def _norm2(components: jax.Array) -> jax.Array:
+    """Squared norm of a component-major array (d, ...): the components added (see :func:`~vsph_jax.kernels.dot`)."""
+    out = components[0] ** 2
+    for c in range(1, components.shape[0]):
+        out = out + components[c] ** 2
+    return out
 
 
 def density_jacobian(geom: PairGeometry, mass, kernel: Kernel, h, live=None) -> DensityJacobian:
@@ -153,9 +155,7 @@ def density_jacobian(geom: PairGeometry, mass, kernel: Kernel, h, live=None) -> 
     pairs = geom.pairs
     mask = geom.mask if live is None else geom.mask & live
     # m_b W'(r)/r per pair, then one component of x_a - x_b at a time (component-major, no transpose)
-    r = geom.r
-    positive = mask & (r > 0)
-    radial = jnp.where(positive, pairs.of_j(mass) * kernel.dw_dr(r, h) / jnp.where(positive, r, 1.0), 0.0)
+    radial = jnp.where(mask, pairs.of_j(mass) * kernel.dw_dr_over_r(geom.r, h), 0.0)
     block = jnp.stack([radial * geom.dx[..., c] for c in range(geom.dx.shape[-1])], axis=0)
     row_sum = jnp.stack([pairs.sum_over_j(b) for b in block], axis=0)
     return DensityJacobian(block=block, row_sum=row_sum, mass=mass, pairs=pairs)

@@ -89,12 +89,15 @@ class Kernel(eqx.Module):
         _, df = jax.jvp(self.shape, (q,), (jnp.ones_like(q),))
         return self.sigma() / h ** (self.dim + 1) * df
 
-    def gradient(self, dx: jax.Array, h: jax.Array) -> jax.Array:
-        r"""Kernel gradient :math:`\nabla W(\mathbf{x}) = W'(r)\,\mathbf{x}/r`, zero at r = 0."""
-        r = safe_norm(dx)
+    def dw_dr_over_r(self, r: jax.Array, h: jax.Array) -> jax.Array:
+        """W'(r)/r, zero at r = 0 (double ``where``: finite gradients there): the gradient's radial factor."""
         positive = r > 0
         inv_r = jnp.where(positive, 1.0 / jnp.where(positive, r, 1.0), 0.0)
-        return (self.dw_dr(r, h) * inv_r)[..., None] * dx
+        return self.dw_dr(r, h) * inv_r
+
+    def gradient(self, dx: jax.Array, h: jax.Array) -> jax.Array:
+        r"""Kernel gradient :math:`\nabla W(\mathbf{x}) = W'(r)\,\mathbf{x}/r`, zero at r = 0."""
+        return self.dw_dr_over_r(safe_norm(dx), h)[..., None] * dx
 
     def cutoff(self, h) -> float:
         """Support radius (a Python float, for neighbour-list allocation)."""

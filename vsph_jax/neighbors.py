@@ -71,9 +71,8 @@ def _minimum_image(d: jax.Array, box, periodic) -> jax.Array:
     """The minimum image of displacements ``d`` (..., dim) in the extended box (see the module docstring)."""
     if not any(periodic):
         return d
-    row = (1,) * (d.ndim - 1) + (d.shape[-1],)
-    side = jnp.asarray(box, d.dtype).reshape(row)
-    return jnp.where(np.asarray(periodic).reshape(row), d - side * jnp.round(d / side), d)
+    side = Space._row(box, d)
+    return jnp.where(Space._row(periodic, d, bool), d - side * jnp.round(d / side), d)
 
 
 class Space(eqx.Module):

@@ -101,7 +101,7 @@ from .lagrangian import (System, constraint_density, density, external_energy, f
 from .neighbors import NeighborList, NeighborSearch, did_overflow, pairs_of
 from .particles import State
 
-__all__ = ["LinearSolver", "ConjugateGradient", "DenseSolve", "SolveInfo", "STABILIZATION", "fractional_step", "PressureSystem",
+__all__ = ["LinearSolver", "ConjugateGradient", "default_solver", "DenseSolve", "SolveInfo", "STABILIZATION", "fractional_step", "PressureSystem",
            "pressure_system", "check_model", "compliance", "explicit_force"]
 
 
@@ -176,6 +176,15 @@ class ConjugateGradient(LinearSolver):
         x, _ = jsl.cg(shifted, rhs, tol=self.tol, atol=self.tol * scale, maxiter=self.maxiter, M=precond)
         x = jnp.where(active, x, 0.0)
         return x, _info(operator, x, rhs, self.tol, scale)
+
+
+def default_solver(dtype) -> ConjugateGradient:
+    """The pressure solve :func:`fractional_step` uses unless given one: Jacobi CG at relative tolerance 1e-6 in
+    float64, 1e-3 in float32 (round-off bounds the attainable residual near eps * cond(A)), with the shift of
+    :meth:`ConjugateGradient.solve` well below it."""
+    if jnp.dtype(dtype) == jnp.float64:
+        return ConjugateGradient(tol=1e-6, regularization=1e-10)
+    return ConjugateGradient(tol=1e-3, regularization=1e-6)
 
 
 class DenseSolve(LinearSolver):
@@ -320,8 +329,7 @@ def _stabilization_weights(geom, system, pairs, diag_a, gamma):
     r"""Pair weights :math:`\beta\,(-W'(r)/r)` of the pressure stabilisation, scaled so that its
     diagonal is ``gamma`` times the mean diagonal of A over fluid particles (0 disables it)."""
     model = system.model
-    safe_r = jnp.where(geom.r > 0, geom.r, 1.0)
-    kappa = jnp.where(geom.mask & (geom.r > 0), -model.kernel.dw_dr(geom.r, model.h) / safe_r, 0.0)
+    kappa = jnp.where(geom.mask, -model.kernel.dw_dr_over_r(geom.r, model.h), 0.0)
     if not gamma:
         return jnp.zeros_like(kappa)
     fluid = system.particles.fluid
@@ -359,9 +367,8 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
 
     Args:
         neighbor: neighbour-list factory.
-        solver: the pressure solve (default :class:`ConjugateGradient` with relative
-            tolerance 1e-6 in float64, 1e-3 in float32, where round-off bounds the attainable
-            residual near eps * cond(A)); a test swaps in :class:`DenseSolve`.
+        solver: the pressure solve (default :func:`default_solver`: Jacobi CG at relative
+            tolerance 1e-6 in float64, 1e-3 in float32); a test swaps in :class:`DenseSolve`.
         constraint: ``"velocity"`` (eqs. 36-41, the paper) or ``"position"`` (eq. 20 by
             Newton iterations).
         newton_iterations: for ``"position"``.
@@ -474,11 +481,7 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
     if not 0.0 <= free_surface_threshold < 1.0:
         raise ValueError(f"free_surface_threshold={free_surface_threshold!r}; expected a number in [0, 1)")
     def get_solver(dtype):
-        if solver is not None:
-            return solver
-        if dtype == jnp.float64:
-            return ConjugateGradient(tol=1e-6, regularization=1e-10)
-        return ConjugateGradient(tol=1e-3, regularization=1e-6)
+        return default_solver(dtype) if solver is None else solver
 
     def solve_with(ps, slv, diagonal, rhs, scale):
         y, info = slv.solve(ps.apply, jnp.where(ps.constrained, rhs, 0.0), diagonal, rhs.shape[0], scale)
