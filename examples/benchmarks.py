@@ -598,8 +598,9 @@ def profile(args) -> dict:
     """Where a projection step's time goes, at SPlisHSPlasH's dam break (4,851 fluid particles), t = 0.3 s, in the
     standard form (``projection = "standard"``, the scene's unilateral walls: the form that reaches t = 1 s there).
 
-    Each part is its own jitted function, timed as the median of repeats; parts that need the pressure
-    system build it inside and the build's time is subtracted. 'CG solve from zero' solves the paper's-form
+    Each part is its own jitted function, timed as the median of repeats, on the pairs the step uses (dense: those
+    within the kernel support, ``compact_pairs``; 'pairs within the support' times that selection); parts that
+    need the pressure system build it inside and the build's time is subtracted. 'CG solve from zero' solves the paper's-form
     right-hand side without its free-surface (Dirichlet) part from zero, at the step's tolerance and scale (a
     measure of the solver, not of the step, whose CG starts from the last step's pressure); 'whole step' is one
     whole step, timed the same way, with a list that needs no rebuild, 'whole step with its rebuild' the same step
@@ -612,6 +613,7 @@ def profile(args) -> dict:
 
     from vsph_jax import driver, scenes
     from vsph_jax import projection as P
+    from vsph_jax.density import support_pairs
     from vsph_jax.lagrangian import rayleigh_dissipation
     from vsph_jax.neighbors import neighbor_search, pairs_of
 
@@ -641,15 +643,22 @@ def profile(args) -> dict:
                 ts.append(time.perf_counter() - t0)
             return 1e3 * float(np.median(ts))
 
+        capacity = P.support_capacity(nbrs.idx.shape[1], setup.cutoff, setup.skin, x.shape[-1]) if fmt == "dense" else 0
+
+        def pairs_at(x, nb):  # the step's pairs: those within the kernel support (dense; see compact_pairs)
+            if fmt != "dense":
+                return pairs_of(nb)
+            return support_pairs(x, pairs_of(nb), system.space, system.model.kernel, system.model.h, capacity)[0]
+
         def ps_of(x, nb):
-            return P.pressure_system(x, system, pairs_of(nb), dt, 0.95, 0.05)
+            return P.pressure_system(x, system, pairs_at(x, nb), dt, 0.95, 0.05)
 
         def system_build(x, nb):
             ps = ps_of(x, nb)
             return ps.rho, ps.jacobi_diagonal(), ps.stab_w
 
         def rhs_of(ps, x, nb, with_scale=False):
-            force = P.explicit_force(x, v, p, system, pairs_of(nb), ps)
+            force = P.explicit_force(x, v, p, system, pairs_at(x, nb), ps)
             fluid = system.particles.fluid[:, None]
             vt = jnp.where(fluid, v + dt * force / system.particles.mass[:, None], v)
             b = ps.restrict(ps.weight * ps.density_rate(vt + v))
@@ -681,11 +690,12 @@ def profile(args) -> dict:
             # every other step of this run from t ~ 0.3 s, where the fastest particles move ~ skin / 2 per step
             "neighbour rebuild": timed(lambda x, nb: search.update(x, nb).idx, x, dataclasses.replace(
                 nbrs, reference_position=nbrs.reference_position + setup.skin)),
+            "pairs within the support (compaction)": timed(lambda x, nb: pairs_at(x, nb).j, x, nbrs),
             "pressure system (density, Jacobian blocks, Jacobi diagonal, stabilisation)": build,
             "predictor forces (gravity, pressure by G^T, Rayleigh viscosity)":
                 timed(lambda x, nb: rhs_of(ps_of(x, nb), x, nb), x, nbrs) - build,
             "of which Rayleigh viscosity": timed(lambda x, nb: jax.grad(rayleigh_dissipation, argnums=1)(
-                x, v, system, pairs_of(nb), ps_of(x, nb).rho), x, nbrs) - timed(lambda x, nb: ps_of(x, nb).rho, x, nbrs),
+                x, v, system, pairs_at(x, nb), ps_of(x, nb).rho), x, nbrs) - timed(lambda x, nb: ps_of(x, nb).rho, x, nbrs),
             "one operator application": (timed(one_apply, x, nbrs) - build) / 20,
             "CG solve from zero": timed(with_cg, x, nbrs) - timed(lambda x, nb: rhs_of(ps_of(x, nb), x, nb), x, nbrs),
             "whole step": timed(lambda s, nb: step(s, nb, system, dt), state, fresh),

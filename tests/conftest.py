@@ -5,6 +5,8 @@ The tolerance table is per dtype; tests that claim float64 round-off use ``TOL``
 import os
 
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
+# the CLI's persistent compilation cache stays out of the user's home in tests (test_cli tests it in a tmp folder)
+os.environ.setdefault("VSPH_COMPILATION_CACHE", "off")
 
 import jax
 

@@ -67,6 +67,29 @@ def test_run_projection(tmp_path):
     assert summary["diagnostics"]["solver_residual_max"] < 1e-3
 
 
+def test_run_with_compilation_cache(tmp_path):
+    """--compilation-cache DIR: the first run fills DIR with compiled executables, a second run of the same scene
+    loads them and writes the same frames."""
+    cache = tmp_path / "xla"
+    finals = []
+    for k in range(2):
+        out = tmp_path / f"run{k}"
+        r = _vsph("run", "hydrostatic", "--method", "isph", "--dx", "0.1", "--t-end", "0.05", "--out", str(out),
+                  "--no-progress", "--no-vtk", "--compilation-cache", str(cache))
+        assert r.returncode == 0, r.stderr
+        chunks = sorted(p.name for p in cache.iterdir() if p.name.startswith("jit_chunk"))
+        if k == 0:
+            entries = chunks
+            assert entries, sorted(p.name for p in cache.iterdir())
+        with np.load(sorted((out / "frames").glob("*.npz"))[-1]) as f:
+            finals.append((f["position"].copy(), f["pressure"].copy()))
+    # the step's chunk was loaded, not compiled under another key (small functions, whose compile time may cross
+    # the cache's 0.5 s threshold on a loaded machine, can add entries: not compared)
+    assert chunks == entries
+    np.testing.assert_array_equal(finals[0][0], finals[1][0])
+    np.testing.assert_array_equal(finals[0][1], finals[1][1])
+
+
 def test_bad_input_through_the_cli(tmp_path, capsys):
     """Every bad-input case of issue 6, in-process (one line on stderr naming field and value, exit 2,
     no traceback); they fail before any run starts. The subprocess path is covered above."""

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from vsph_jax import boundaries
-from vsph_jax.density import density_jacobian, density_rate, pair_geometry, summation_density
+from vsph_jax.density import density_jacobian, density_rate, pair_geometry, summation_density, support_pairs
 from vsph_jax.kernels import CubicSpline, WendlandC2
 from vsph_jax.neighbors import did_overflow, make_space, neighbor_search, pairs_of
 
@@ -156,3 +156,54 @@ def test_dense_rebuild_equals_jax_md(dim, periodic):
     assert bool(did_overflow(search._rebuild_dense(internal, small)))
     with jax.numpy_rank_promotion("allow"):
         assert bool(did_overflow(search._fns.update(internal, small)))
+
+
+@pytest.mark.parametrize("fmt", ["dense", "sparse"])
+def test_support_pairs_keep_exactly_the_pairs_within_2h(fmt):
+    """support_pairs: the pairs within the kernel support, each row's in the list's order in its first slots
+    (dense), the same density as the whole list; a capacity below a row's count reports the overflow."""
+    rng = np.random.default_rng(11)
+    dx = 0.1
+    pos = boundaries.lattice([0.0, 0.0], [1.2, 1.2], dx) + rng.normal(scale=0.15 * dx, size=(144, 2))
+    space = make_space([0.0, 0.0], [1.2, 1.2], [True, False], margin=0.5)
+    kernel, h = CubicSpline(dim=2), jnp.asarray(1.3 * dx)
+    search = neighbor_search(space, 2 * float(h), 0.6 * float(h), format=fmt)
+    x = jnp.asarray(pos)
+    pairs = pairs_of(search.allocate(x))
+    mass = jnp.full((pos.shape[0],), 1.0)
+    n = pos.shape[0]
+    # reference: the list's own pairs within 2h, in order
+    j_all = np.asarray(pairs.j)
+    i_all = np.repeat(np.arange(n)[:, None], j_all.shape[1], 1) if pairs.dense else np.asarray(pairs.i)
+    valid = np.asarray(pairs.valid)
+    d = np.asarray(space.displacement(x[np.minimum(i_all, n - 1)], x[np.minimum(j_all, n - 1)]))
+    within = valid & ((d**2).sum(-1) < (2 * float(h)) ** 2)
+    counts = np.bincount(i_all[within], minlength=n)
+    capacity = int(counts.max()) + 1
+    kept, lost = support_pairs(x, pairs, space, kernel, h, capacity)
+    assert not bool(lost)
+    if fmt == "dense":
+        assert kept.j.shape == (n, capacity) and capacity < j_all.shape[1]
+        for a in range(n):
+            want = j_all[a][within[a]]
+            got = np.asarray(kept.j[a])[np.asarray(kept.valid[a])]
+            np.testing.assert_array_equal(got, want)
+            assert np.all(np.asarray(kept.j[a])[len(want):] == n)  # padding after them
+    else:
+        np.testing.assert_array_equal(np.asarray(kept.valid), within)
+    rho_all = summation_density(x, mass, pairs, space, kernel, h)
+    rho_kept = summation_density(x, mass, kept, space, kernel, h)
+    np.testing.assert_allclose(np.asarray(rho_kept), np.asarray(rho_all), rtol=1e-6)
+    if fmt == "dense":
+        _, lost = support_pairs(x, pairs, space, kernel, h, int(counts.max()) - 1)
+        assert bool(lost)
+
+
+@pytest.mark.parametrize("k", [1, 7, 32, 48, 100, 180])
+def test_running_count_equals_cumsum(k):
+    """The compactions' running count (triangular products, by blocks of 32) equals jnp.cumsum exactly."""
+    from vsph_jax.neighbors import _running_count
+
+    mask = np.random.default_rng(k).random((257, k)) < 0.6
+    mask[3] = True  # a full row: the largest counts
+    np.testing.assert_array_equal(np.asarray(_running_count(jnp.asarray(mask))), np.cumsum(mask, axis=1))

@@ -12,7 +12,7 @@ from vsph_jax import driver, scenes
 from vsph_jax.lagrangian import discrete_lagrangian_fractional, pressure_energy
 from vsph_jax.neighbors import neighbor_search, pairs_of
 from vsph_jax.particles import FLUID
-from vsph_jax.projection import ConjugateGradient, DenseSolve, fractional_step, pressure_system
+from vsph_jax.projection import ConjugateGradient, DenseSolve, fractional_step, pressure_system, support_capacity
 
 import reference
 from helpers import perturbed
@@ -204,6 +204,39 @@ def test_dam_break_stable_at_ten_times_explicit_dt():
     assert all(b >= a - 1e-6 for a, b in zip(front, front[1:])) and front[-1] > 3.0
     v_free_fall = np.sqrt(2 * 9.81 * 2.0)
     assert result.summary["diagnostics"]["max_speed"] < 1.5 * v_free_fall
+
+
+@pytest.mark.parametrize("options", [{"projection": "standard"}, {}, {"constraint": "position"}])
+def test_step_on_support_pairs_equals_step_on_whole_list(options):
+    """compact_pairs (the step's sums over the pairs within 2h only) changes no result: a dam break's first
+    steps (walls, free surface, unilateral walls; the paper's, standard and position forms) in float64 with
+    and without it agree to round-off, and the compacted list is smaller."""
+    options = dict(options)
+    constraint = options.pop("constraint", "velocity")
+    scene = scenes.apply_overrides(dataclasses.replace(scenes.preset("dam_break"), dx=0.1), options)
+    setup = scenes.build(scene, dtype=jnp.float64, method="isph")
+    system, dt = setup.system, jnp.asarray(setup.dt)
+    search = neighbor_search(system.space, setup.cutoff, setup.skin)
+    nbrs = search.allocate(setup.state.position)
+    base = scene.projection_options | {"constraint": constraint}
+    if constraint == "position":
+        base.pop("wall_contact", None)
+    runs = []
+    for compact in (False, True):
+        init, step = fractional_step(search, **(base | {"compact_pairs": compact}))
+        state, _ = jax.jit(init)(setup.state, nbrs, system, dt)
+        nb = nbrs
+        for _ in range(5):
+            state, nb, stats = jax.jit(step)(state, nb, system, dt)
+            assert not bool(stats.overflow)
+        runs.append(state)
+    assert support_capacity(nbrs.idx.shape[1], setup.cutoff, setup.skin, 2) < nbrs.idx.shape[1]
+    a, b = runs
+    speed = float(jnp.abs(a.velocity).max())
+    assert speed > 0
+    np.testing.assert_allclose(np.asarray(b.velocity), np.asarray(a.velocity), rtol=0, atol=1e-9 * speed)
+    np.testing.assert_allclose(np.asarray(b.pressure), np.asarray(a.pressure), rtol=0,
+                               atol=1e-9 * float(jnp.abs(a.pressure).max()))
 
 
 def test_standard_form_dam_break_from_rest_at_dx_003():

@@ -54,7 +54,34 @@ def _parser() -> argparse.ArgumentParser:
                           "closed scenes: the dam break, Taylor-Green)")
     run.add_argument("--adaptive", action="store_const", const=True, default=None,
                      help="on a fault, redo the chunk with dt halved (up to 4 times); meant for --method isph")
+    run.add_argument("--compilation-cache", default=None, metavar="DIR",
+                     help="JAX's persistent compilation cache: a second run of the same scene and sizes loads its "
+                          "compiled steps instead of compiling them (default $VSPH_COMPILATION_CACHE, else "
+                          "~/.cache/vsph_jax/xla; 'off' disables it)")
     return p
+
+
+def _compilation_cache(jax, choice) -> str | None:
+    """Point JAX's persistent compilation cache at ``choice`` (``--compilation-cache``), the environment's
+    ``VSPH_COMPILATION_CACHE`` or ``~/.cache/vsph_jax/xla``; ``off`` leaves it unset. A cache directory
+    that JAX was already given (``JAX_COMPILATION_CACHE_DIR``) is kept. Returns the directory in use."""
+    import os
+    from pathlib import Path
+
+    choice = choice or os.environ.get("VSPH_COMPILATION_CACHE")
+    if choice is not None and choice.strip().lower() in ("off", "0", "none", ""):
+        return None
+    if jax.config.jax_compilation_cache_dir:
+        return jax.config.jax_compilation_cache_dir
+    path = Path(choice).expanduser() if choice else Path.home() / ".cache" / "vsph_jax" / "xla"
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise ValueError(f"--compilation-cache={str(path)!r} cannot be created ({err.strerror}); "
+                         f"give a writable folder or 'off'") from None
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)  # the steps, not every small function
+    return str(path)
 
 
 def _fail(msg: str, debug: bool, code: int = 2):
@@ -165,6 +192,7 @@ def _run(args) -> int:
 
     import jax
 
+    _compilation_cache(jax, args.compilation_cache)
     if options["dtype"] == "float64":
         jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp

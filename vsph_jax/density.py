@@ -31,7 +31,7 @@ import jax.numpy as jnp
 from .kernels import Kernel, safe_norm
 from .neighbors import Pairs, Space
 
-__all__ = ["PairGeometry", "pair_geometry", "summation_density", "density_rate", "DensityJacobian",
+__all__ = ["PairGeometry", "pair_geometry", "support_pairs", "summation_density", "density_rate", "DensityJacobian",
            "density_jacobian"]
 
 
@@ -50,6 +50,25 @@ def pair_geometry(position: jax.Array, pairs: Pairs, space: Space, kernel: Kerne
     r = safe_norm(dx)
     mask = pairs.valid & (r < kernel.support * h)
     return PairGeometry(pairs=pairs, dx=dx, r=r, mask=mask, position=position)
+
+
+def support_pairs(position: jax.Array, pairs: Pairs, space: Space, kernel: Kernel, h,
+                  capacity: int) -> tuple[Pairs, jax.Array]:
+    r"""The pairs within the kernel support at ``position`` in at most ``capacity`` slots a row (dense), and
+    whether a row had more (see :meth:`~vsph_jax.neighbors.Pairs.compact`).
+
+    A neighbour list keeps every pair out to cutoff + skin so that it stays valid while particles move;
+    at one configuration only those within ``2h`` contribute (about (2 / 2.6)^d of them with the
+    projection's skin of 0.6 h). Every sum over pairs at that configuration (the density, its Jacobian,
+    the forces, each operator application of the pressure solve) then runs over the compacted slots. The
+    selection is discrete, like the support mask it replaces: dropped pairs contribute exactly zero (the
+    kernel and its derivatives vanish beyond the support), so values and derivatives are unchanged."""
+    r2 = 0.0
+    for axis in range(position.shape[-1]):  # component by component: gathers of scalars (see Pairs.dot_j)
+        xa = position[:, axis]
+        r2 = r2 + space.axis_displacement(pairs.of_i(xa), pairs.of_j(xa), axis) ** 2
+    reach = kernel.support * h
+    return pairs.compact(r2 < reach * reach, capacity)
 
 
 def density_from_geometry(geom: PairGeometry, mass, kernel: Kernel, h, offset=None) -> jax.Array:

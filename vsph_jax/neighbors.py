@@ -67,6 +67,25 @@ FORMATS = ("dense", "sparse")
 _EXACT = jax.lax.Precision.HIGHEST
 
 
+def _running_count(mask: jax.Array, block: int = 32) -> jax.Array:
+    """``jnp.cumsum(mask, axis=1)`` of an (N, K) boolean array, int32, as products with triangular matrices.
+
+    XLA on this CPU runs an integer cumulative sum along the minor axis as a reduce-window, the slowest part
+    of the list compactions here: on SPlisHSPlasH's dam break (6,519 x 48, 2026-12-17) 2.6-3.0 ms against
+    0.9-1.3 ms for the product with a triangular matrix. Wide rows go by blocks of ``block`` slots: a
+    triangular product within each block, the blocks' totals summed in turn. Counts are small integers, exact
+    in float32 (HIGHEST precision: no TF32 rounding of the inputs on accelerators either)."""
+    n, k = mask.shape
+    b = min(k, block)
+    pad = (-k) % b
+    m = jnp.pad(mask, ((0, 0), (0, pad))).astype(jnp.float32).reshape(n, -1, b)
+    within = jnp.einsum("ncb,bd->ncd", m, jnp.asarray(np.triu(np.ones((b, b), np.float32))), precision=_EXACT)
+    if m.shape[1] > 1:
+        before = jnp.asarray(np.triu(np.ones((m.shape[1],) * 2, np.float32), 1))  # strictly earlier blocks
+        within = within + jnp.einsum("nc,cd->nd", within[:, :, -1], before, precision=_EXACT)[:, :, None]
+    return within.reshape(n, -1)[:, :k].astype(jnp.int32)
+
+
 def _minimum_image(d: jax.Array, box, periodic) -> jax.Array:
     """The minimum image of displacements ``d`` (..., dim) in the extended box (see the module docstring)."""
     if not any(periodic):
@@ -99,6 +118,15 @@ class Space(eqx.Module):
         it is not that function.
         """
         return _minimum_image(a - b, self.box, self.periodic)
+
+    def axis_displacement(self, a: jax.Array, b: jax.Array, axis: int) -> jax.Array:
+        """Component ``axis`` of :meth:`displacement` for coordinate arrays of any matching shapes (the
+        component-major form of the pair sums: every array a gather of scalars)."""
+        d = a - b
+        if not self.periodic[axis]:
+            return d
+        side = jnp.asarray(self.box[axis], d.dtype)
+        return d - side * jnp.round(d / side)
 
     def wrap(self, position: jax.Array) -> jax.Array:
         """Wrap coordinates into [lower, upper) along periodic axes only."""
@@ -235,6 +263,25 @@ class Pairs(eqx.Module):
         return tuple(self.sum_over_j(block[c] * uj) for c in range(block.shape[0]))
 
 
+    def compact(self, keep: jax.Array, capacity: int) -> tuple["Pairs", jax.Array]:
+        """The pairs where ``keep`` (shaped like ``j``), and whether some were lost.
+
+        Dense: each row's kept pairs move, in order, to the first ``capacity`` slots (jax-md's padding
+        index ``n`` after them), by the running count and scatter of jax-md's own dense rebuild; the
+        second value is True when a row kept more than ``capacity`` (those pairs are dropped: an
+        overflow, reported like the list's own). Sparse: the same pairs with ``keep`` in their mask
+        (no smaller list: its segment sums do not depend on the slot count), never an overflow."""
+        if not self.dense:
+            return Pairs(j=self.j, i=self.i, valid=self.valid & keep, n=self.n), jnp.zeros((), bool)
+        keep = keep & self.valid
+        n = self.j.shape[0]
+        count = _running_count(keep)
+        slot = jnp.where(keep, jnp.minimum(count - 1, capacity), capacity)
+        j = jnp.full((n, capacity + 1), self.n, self.j.dtype).at[jnp.arange(n)[:, None], slot].set(self.j)
+        j = j[:, :capacity]
+        return Pairs(j=j, i=None, valid=j < self.n, n=self.n), jnp.max(count[:, -1]) > capacity
+
+
 def pairs_of(nbrs: NeighborList) -> Pairs:
     """Candidate pairs of a jax-md neighbour list, padding masked out."""
     partition, _ = _jax_md()
@@ -357,7 +404,7 @@ class NeighborSearch(eqx.Module):
         r = self.cutoff + self.skin
         ok = (dot(d, d) < r * r) & (ids < n) & (ids != jnp.arange(n, dtype=ids.dtype)[:, None])
         k = nbrs.max_occupancy
-        count = jnp.cumsum(ok, axis=1)
+        count = _running_count(ok)
         slot = jnp.where(ok, jnp.minimum(count - 1, k), k)
         idx = jnp.full((n, k + 1), n, nbrs.idx.dtype).at[jnp.arange(n)[:, None], slot].set(ids.astype(nbrs.idx.dtype))
         err = nbrs.error.update(pec.CELL_LIST_OVERFLOW, cl.did_buffer_overflow)

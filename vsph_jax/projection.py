@@ -88,13 +88,14 @@ from __future__ import annotations
 
 import abc
 import dataclasses
+import math
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import jax.scipy.sparse.linalg as jsl
 
-from .density import DensityJacobian, density_from_geometry, density_jacobian, pair_geometry
+from .density import DensityJacobian, density_from_geometry, density_jacobian, pair_geometry, support_pairs
 from .diagnostics import step_stats
 from .lagrangian import (System, constraint_density, density, external_energy, fluid_pairs, kinetic_energy,
                          pressure_energy_of_density, rayleigh_dissipation)
@@ -359,10 +360,20 @@ def explicit_force(x, v, p, system, pairs, ps):
     return force
 
 
+def support_capacity(slots: int, cutoff: float, skin: float, dim: int, headroom: float = 1.1) -> int:
+    """Slots a row for the pairs within the kernel support: the list's ``slots`` (pairs out to cutoff +
+    skin, with the list's own head room) in proportion to the volumes, times ``headroom``.
+
+    SPlisHSPlasH's dam break (6,519 particles, dense list of 48 slots, skin 0.6 h): 39 pairs at most
+    within reach, 24 at most within the support, capacity 32."""
+    return min(slots, int(math.ceil(slots * (cutoff / (cutoff + skin)) ** dim * headroom)))
+
+
 def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None, constraint: str = "velocity",
                     newton_iterations: int = 3, free_surface_threshold: float = 0.95, theta: float = 1.0,
                     stabilization: float = STABILIZATION, wall_contact: str = "bilateral", density_feedback: float = 0.0,
-                    incremental: bool = True, feedback_compression_only: bool = False):
+                    incremental: bool = True, feedback_compression_only: bool = False,
+                    compact_pairs: bool = True):
     r"""Build the projection step.
 
     Args:
@@ -387,6 +398,10 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
         incremental: True is the paper's incremental form (the predictor carries
             :math:`P^{n-1/2}`, the solve gives :math:`\Delta P`); False drops the pressure from the
             predictor (Chorin's projection: the solve gives the whole pressure). See below.
+        compact_pairs: each step's sums over pairs at x_n run over the pairs within the kernel support
+            only (:func:`~vsph_jax.density.support_pairs`, dense lists; the same values), not over all
+            those the list holds out to cutoff + skin. A row with more such pairs than
+            :func:`support_capacity` is an overflow of the list.
 
     Returns:
         ``(init_fn, step_fn)``. ``step_fn(state, nbrs, system, dt) -> (state, nbrs, stats)``.
@@ -480,6 +495,13 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
         raise ValueError(f"theta={theta!r}; expected a number in [0, 1]")
     if not 0.0 <= free_surface_threshold < 1.0:
         raise ValueError(f"free_surface_threshold={free_surface_threshold!r}; expected a number in [0, 1)")
+    def at_support(x, pairs, system):
+        """The step's pairs within the kernel support (see ``compact_pairs``) and whether a row overflowed."""
+        if not (compact_pairs and pairs.dense):
+            return pairs, jnp.zeros((), bool)
+        capacity = support_capacity(pairs.j.shape[1], neighbor.cutoff, neighbor.skin, x.shape[-1])
+        return support_pairs(x, pairs, system.space, system.model.kernel, system.model.h, capacity)
+
     def get_solver(dtype):
         return default_solver(dtype) if solver is None else solver
 
@@ -495,8 +517,8 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
     def init_fn(state: State, nbrs: NeighborList, system: System, dt):
         """Starting pressure P^{-1/2} (see above); returns (state, SolveInfo)."""
         nbrs = neighbor.update(state.position, nbrs)
-        pairs = pairs_of(nbrs)
         x, v = state.position, state.velocity
+        pairs, _ = at_support(x, pairs_of(nbrs), system)  # an overflow here shows again in the first step
         ps = pressure_system(x, system, pairs, dt, free_surface_threshold, stabilization)
         zero = jnp.zeros_like(state.pressure)
         force = explicit_force(x, v, zero, system, pairs, ps)
@@ -524,6 +546,9 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
             nbrs = neighbor.update(x, nbrs)
             pairs = pairs_of(nbrs)
             overflow = overflow | did_overflow(nbrs)
+        pairs_reach = pairs  # out to cutoff + skin: for the densities at x_{n+1} of the position-level form
+        pairs, lost = at_support(x, pairs, system)
+        overflow = overflow | lost
 
         ps = pressure_system(x, system, pairs, dt, free_surface_threshold, stabilization)
         slv = get_solver(x.dtype)
@@ -614,7 +639,7 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
             for _ in range(newton_iterations):
                 v_new = jnp.where(fluid, v_tilde + 0.5 * dt * ps.pressure_acceleration(ps.expand(dp)), v)
                 x_new = system.space.shift(x, dt * jnp.where(fluid, v_new, 0.0))  # walls stay put (a lid is a belt)
-                j_new = rho0 / constraint_density(x_new, system, pairs, x_new)
+                j_new = rho0 / constraint_density(x_new, system, pairs_reach, x_new)
                 resid = ps.restrict(to_rate * (j_new + j_n - 2.0)) + ps.compliance * (ps.expand(p_old) + dp)
                 delta, info = solve(-resid)
                 dp = dp + delta
