@@ -207,3 +207,23 @@ def test_running_count_equals_cumsum(k):
     mask = np.random.default_rng(k).random((257, k)) < 0.6
     mask[3] = True  # a full row: the largest counts
     np.testing.assert_array_equal(np.asarray(_running_count(jnp.asarray(mask))), np.cumsum(mask, axis=1))
+
+
+def test_jax_md_without_its_package_init():
+    """neighbors._jax_md loads jax-md's partition and space without jax-md's __init__ (15 s of imports) and
+    leaves a package whose other submodules still import on attribute access (a fresh process)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "from vsph_jax import neighbors\n"
+        "partition, space = neighbors._jax_md()\n"
+        "assert 'jax_md.rigid_body' not in sys.modules and 'jax_md.energy' not in sys.modules\n"
+        "import jax_md\n"
+        "assert jax_md.partition is partition and jax_md.quantity.__name__ == 'jax_md.quantity'\n"
+        "assert not hasattr(jax_md, 'no_such_module')\n"
+        "print('ok')\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr[-2000:]

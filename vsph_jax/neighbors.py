@@ -56,7 +56,36 @@ NeighborList = object  # jax_md.partition.NeighborList; jax-md is imported lazil
 
 
 def _jax_md():
-    """Import jax-md on first use, so that ``vsph --help`` and ``vsph list`` stay fast."""
+    """jax-md's ``partition`` and ``space``, imported on first use (so that ``vsph --help`` and ``vsph list``
+    stay fast) and without jax-md's package ``__init__``.
+
+    That ``__init__`` imports every submodule (energy models with e3nn, scipy and sympy; rigid bodies, which
+    compute at import): 15.2 s of a fresh process here (``python -X importtime``, 2026-12-17: ``rigid_body``
+    7.7 s, ``energy`` 4.6 s), against 0.1 s for ``partition`` and ``space`` once jax is loaded. Unless jax-md
+    is already imported, the package is registered from its spec without running ``__init__``, with a
+    module-level ``__getattr__`` that imports a submodule on first access, so ``import jax_md;
+    jax_md.energy`` elsewhere in the same process still works (``tests/test_density.py``)."""
+    import sys
+
+    if "jax_md" not in sys.modules:
+        import importlib
+        import importlib.util
+
+        spec = importlib.util.find_spec("jax_md")
+        if spec is None:
+            raise ImportError("vsph_jax needs jax-md: pip install jax-md")
+        package = importlib.util.module_from_spec(spec)  # __path__ set, __init__ not run
+
+        def submodule(name):
+            if name.startswith("__"):
+                raise AttributeError(name)
+            try:
+                return importlib.import_module(f"jax_md.{name}")
+            except ModuleNotFoundError:
+                raise AttributeError(f"module 'jax_md' has no attribute {name!r}") from None
+
+        package.__getattr__ = submodule
+        sys.modules["jax_md"] = package
     from jax_md import partition, space
 
     return partition, space
