@@ -195,6 +195,8 @@ def test_support_pairs_keep_exactly_the_pairs_within_2h(fmt):
     rho_kept = summation_density(x, mass, kept, space, kernel, h)
     np.testing.assert_allclose(np.asarray(rho_kept), np.asarray(rho_all), rtol=1e-6)
     if fmt == "dense":
+        _, lost = support_pairs(x, pairs, space, kernel, h, int(counts.max()))  # exactly enough
+        assert not bool(lost)
         _, lost = support_pairs(x, pairs, space, kernel, h, int(counts.max()) - 1)
         assert bool(lost)
 

@@ -216,15 +216,22 @@ def test_step_on_support_pairs_equals_step_on_whole_list(options):
     scene = scenes.apply_overrides(dataclasses.replace(scenes.preset("dam_break"), dx=0.1), options)
     setup = scenes.build(scene, dtype=jnp.float64, method="isph")
     system, dt = setup.system, jnp.asarray(setup.dt)
+    # jittered, and moving about 0.1 dx a step, so that pairs enter and leave the support between x_n and
+    # x_{n+1} (the position form's densities at x_{n+1} need the whole list: with the support's pairs there
+    # this test fails)
+    start = perturbed(setup, amplitude=0.15)
+    fluid = np.asarray(system.particles.kind) == FLUID
+    kick = np.where(fluid[:, None], np.random.default_rng(2).normal(size=start.velocity.shape), 0.0)
+    start = dataclasses.replace(start, velocity=start.velocity + 0.02 * scene.dx / float(dt) * jnp.asarray(kick))
     search = neighbor_search(system.space, setup.cutoff, setup.skin)
-    nbrs = search.allocate(setup.state.position)
+    nbrs = search.allocate(start.position)
     base = scene.projection_options | {"constraint": constraint}
     if constraint == "position":
         base.pop("wall_contact", None)
     runs = []
     for compact in (False, True):
         init, step = fractional_step(search, **(base | {"compact_pairs": compact}))
-        state, _ = jax.jit(init)(setup.state, nbrs, system, dt)
+        state, _ = jax.jit(init)(start, nbrs, system, dt)
         nb = nbrs
         for _ in range(5):
             state, nb, stats = jax.jit(step)(state, nb, system, dt)
@@ -232,11 +239,49 @@ def test_step_on_support_pairs_equals_step_on_whole_list(options):
         runs.append(state)
     assert support_capacity(nbrs.idx.shape[1], setup.cutoff, setup.skin, 2) < nbrs.idx.shape[1]
     a, b = runs
+
+    def within(x):  # the list's pairs within 2h at x
+        pairs = pairs_of(nbrs)
+        xj = x[jnp.minimum(pairs.j, x.shape[0] - 1)]
+        d = system.space.displacement(x[:, None, :], xj)
+        return np.asarray(pairs.valid & (jnp.sum(d * d, -1) < setup.cutoff**2))
+
+    assert (within(a.position) != within(start.position)).sum() > 50  # pairs entered and left the support
+    # CG stops at its tolerance (1e-6 relative in float64): two runs whose operators differ in round-off may stop
+    # an iteration apart, so they agree to the solver's tolerance, not to round-off
     speed = float(jnp.abs(a.velocity).max())
     assert speed > 0
-    np.testing.assert_allclose(np.asarray(b.velocity), np.asarray(a.velocity), rtol=0, atol=1e-9 * speed)
+    np.testing.assert_allclose(np.asarray(b.velocity), np.asarray(a.velocity), rtol=0, atol=1e-6 * speed)
     np.testing.assert_allclose(np.asarray(b.pressure), np.asarray(a.pressure), rtol=0,
-                               atol=1e-9 * float(jnp.abs(a.pressure).max()))
+                               atol=1e-6 * float(jnp.abs(a.pressure).max()))
+
+
+def test_step_reports_an_overflow_of_the_support_pairs(monkeypatch):
+    """The step does sum over the selected pairs: with room for one pair a row the selection overflows, and the
+    step says so (the driver then reallocates); a box so small that the list holds every other particle
+    (jax-md's cap, N - 1 slots) keeps its whole list and runs."""
+    import vsph_jax.projection as projection_module
+
+    scene = scenes.apply_overrides(dataclasses.replace(scenes.preset("dam_break"), dx=0.1), {"projection": "standard"})
+    setup = scenes.build(scene, dtype=jnp.float64, method="isph")
+    system, dt = setup.system, jnp.asarray(setup.dt)
+    search = neighbor_search(system.space, setup.cutoff, setup.skin)
+    nbrs = search.allocate(setup.state.position)
+    monkeypatch.setattr(projection_module, "support_capacity", lambda *args, **kwargs: 1)
+    init, step = fractional_step(search, **scene.projection_options)
+    state, _ = jax.jit(init)(setup.state, nbrs, system, dt)
+    assert bool(jax.jit(step)(state, nbrs, system, dt)[2].overflow)
+    monkeypatch.undo()
+    tiny = scenes.apply_overrides(dataclasses.replace(scenes.preset("taylor_green"), dx=0.2), {"projection": "standard"})
+    setup = scenes.build(tiny, dtype=jnp.float64, method="isph")
+    search = neighbor_search(setup.system.space, setup.cutoff, setup.skin)
+    nbrs = search.allocate(setup.state.position)
+    assert nbrs.idx.shape[1] >= setup.state.position.shape[0] - 1  # jax-md's cap
+    init, step = fractional_step(search, **tiny.projection_options)
+    state, _ = jax.jit(init)(setup.state, nbrs, setup.system, jnp.asarray(setup.dt))
+    for _ in range(3):
+        state, nbrs, stats = jax.jit(step)(state, nbrs, setup.system, jnp.asarray(setup.dt))
+        assert not bool(stats.overflow)
 
 
 def test_standard_form_dam_break_from_rest_at_dx_003():

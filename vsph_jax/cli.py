@@ -62,23 +62,31 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _compilation_cache(jax, choice) -> str | None:
-    """Point JAX's persistent compilation cache at ``choice`` (``--compilation-cache``), the environment's
-    ``VSPH_COMPILATION_CACHE`` or ``~/.cache/vsph_jax/xla``; ``off`` leaves it unset. A cache directory
-    that JAX was already given (``JAX_COMPILATION_CACHE_DIR``) is kept. Returns the directory in use."""
+    """Point JAX's persistent compilation cache at ``choice`` (``--compilation-cache``; it wins over everything),
+    else the environment's ``VSPH_COMPILATION_CACHE``, else a directory JAX was already given
+    (``JAX_COMPILATION_CACHE_DIR``), else ``~/.cache/vsph_jax/xla``; ``off`` (or an empty value) disables it.
+    A folder that cannot be created is an error when it was asked for, a warning for the default (the run goes
+    on without a cache: a read-only home must not stop a run that never asked for one). Returns the folder."""
     import os
     from pathlib import Path
 
-    choice = choice or os.environ.get("VSPH_COMPILATION_CACHE")
+    explicit = choice is not None
+    if choice is None:
+        choice = os.environ.get("VSPH_COMPILATION_CACHE")
+        explicit = choice is not None
     if choice is not None and choice.strip().lower() in ("off", "0", "none", ""):
         return None
-    if jax.config.jax_compilation_cache_dir:
+    if choice is None and jax.config.jax_compilation_cache_dir:
         return jax.config.jax_compilation_cache_dir
     path = Path(choice).expanduser() if choice else Path.home() / ".cache" / "vsph_jax" / "xla"
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError as err:
-        raise ValueError(f"--compilation-cache={str(path)!r} cannot be created ({err.strerror}); "
-                         f"give a writable folder or 'off'") from None
+        if explicit:
+            raise ValueError(f"--compilation-cache={str(path)!r} cannot be created ({err.strerror}); "
+                             f"give a writable folder or 'off'") from None
+        print(f"vsph: warning: no compilation cache ({path}: {err.strerror})", file=sys.stderr)
+        return None
     jax.config.update("jax_compilation_cache_dir", str(path))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)  # the steps, not every small function
     return str(path)

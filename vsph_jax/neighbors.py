@@ -105,6 +105,8 @@ def _running_count(mask: jax.Array, block: int = 32) -> jax.Array:
     triangular product within each block, the blocks' totals summed in turn. Counts are small integers, exact
     in float32 (HIGHEST precision: no TF32 rounding of the inputs on accelerators either)."""
     n, k = mask.shape
+    if k == 0:
+        return jnp.zeros((n, 0), jnp.int32)
     b = min(k, block)
     pad = (-k) % b
     m = jnp.pad(mask, ((0, 0), (0, pad))).astype(jnp.float32).reshape(n, -1, b)

@@ -360,12 +360,15 @@ def explicit_force(x, v, p, system, pairs, ps):
     return force
 
 
-def support_capacity(slots: int, cutoff: float, skin: float, dim: int, headroom: float = 1.1) -> int:
+def support_capacity(slots: int, cutoff: float, skin: float, dim: int, headroom: float = 1.2) -> int:
     """Slots a row for the pairs within the kernel support: the list's ``slots`` (pairs out to cutoff +
     skin, with the list's own head room) in proportion to the volumes, times ``headroom``.
 
     SPlisHSPlasH's dam break (6,519 particles, dense list of 48 slots, skin 0.6 h): 39 pairs at most
-    within reach, 24 at most within the support, capacity 32."""
+    within reach, 24 at most within the support, capacity 35. Lattice counts do not follow the volumes
+    exactly: at h = 1.12-1.15 dx a 2D lattice has 20 pairs within 2h where 1.1 times the volume ratio gave 20
+    slots (review, 2026-12-17), hence 1.2. A row with more is an overflow: the driver reallocates a larger
+    list, whose capacity grows with it."""
     return min(slots, int(math.ceil(slots * (cutoff / (cutoff + skin)) ** dim * headroom)))
 
 
@@ -497,9 +500,12 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
         raise ValueError(f"free_surface_threshold={free_surface_threshold!r}; expected a number in [0, 1)")
     def at_support(x, pairs, system):
         """The step's pairs within the kernel support (see ``compact_pairs``) and whether a row overflowed."""
-        if not (compact_pairs and pairs.dense):
+        n, slots = pairs.j.shape if pairs.dense else (0, 0)
+        # jax-md caps a dense list at N - 1 slots (every other particle): there the list has no head room to
+        # grow into, and a capacity in proportion to the volumes could overflow for good (a 5 x 5 periodic box)
+        if not (compact_pairs and pairs.dense) or slots >= n - 1:
             return pairs, jnp.zeros((), bool)
-        capacity = support_capacity(pairs.j.shape[1], neighbor.cutoff, neighbor.skin, x.shape[-1])
+        capacity = support_capacity(slots, neighbor.cutoff, neighbor.skin, x.shape[-1])
         return support_pairs(x, pairs, system.space, system.model.kernel, system.model.h, capacity)
 
     def get_solver(dtype):
@@ -518,7 +524,9 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
         """Starting pressure P^{-1/2} (see above); returns (state, SolveInfo)."""
         nbrs = neighbor.update(state.position, nbrs)
         x, v = state.position, state.velocity
-        pairs, _ = at_support(x, pairs_of(nbrs), system)  # an overflow here shows again in the first step
+        # the whole list, not the support's pairs: it runs once, and the driver redoes chunks, not this solve,
+        # when a list overflows, so a truncated selection here would stay in P^{-1/2} (review, 2026-12-17)
+        pairs = pairs_of(nbrs)
         ps = pressure_system(x, system, pairs, dt, free_surface_threshold, stabilization)
         zero = jnp.zeros_like(state.pressure)
         force = explicit_force(x, v, zero, system, pairs, ps)
