@@ -613,7 +613,6 @@ def profile(args) -> dict:
 
     from vsph_jax import driver, scenes
     from vsph_jax import projection as P
-    from vsph_jax.density import support_pairs
     from vsph_jax.lagrangian import rayleigh_dissipation
     from vsph_jax.neighbors import neighbor_search, pairs_of
 
@@ -643,12 +642,8 @@ def profile(args) -> dict:
                 ts.append(time.perf_counter() - t0)
             return 1e3 * float(np.median(ts))
 
-        capacity = P.support_capacity(nbrs.idx.shape[1], setup.cutoff, setup.skin, x.shape[-1]) if fmt == "dense" else 0
-
         def pairs_at(x, nb):  # the step's pairs: those within the kernel support (dense; see compact_pairs)
-            if fmt != "dense":
-                return pairs_of(nb)
-            return support_pairs(x, pairs_of(nb), system.space, system.model.kernel, system.model.h, capacity)[0]
+            return P.step_pairs(x, pairs_of(nb), system, search)[0]
 
         def ps_of(x, nb):
             return P.pressure_system(x, system, pairs_at(x, nb), dt, 0.95, 0.05)

@@ -117,6 +117,17 @@ def _running_count(mask: jax.Array, block: int = 32) -> jax.Array:
     return within.reshape(n, -1)[:, :k].astype(jnp.int32)
 
 
+def _compact_rows(keep: jax.Array, values: jax.Array, capacity: int, fill) -> tuple[jax.Array, jax.Array]:
+    """Each row's ``values`` where ``keep`` (both (N, K)), in order, in the first ``capacity`` slots, ``fill``
+    after them (jax-md's dense compaction: the running count and a scatter), and whether a row kept more
+    than ``capacity`` (those are dropped: an overflow). The dense rebuild and :meth:`Pairs.compact` use it."""
+    n = keep.shape[0]
+    count = _running_count(keep)
+    slot = jnp.where(keep, jnp.minimum(count - 1, capacity), capacity)
+    out = jnp.full((n, capacity + 1), fill, values.dtype).at[jnp.arange(n)[:, None], slot].set(values)
+    return out[:, :capacity], jnp.max(count, initial=0) > capacity  # counts rise along a row: its last is its max
+
+
 def _minimum_image(d: jax.Array, box, periodic) -> jax.Array:
     """The minimum image of displacements ``d`` (..., dim) in the extended box (see the module docstring)."""
     if not any(periodic):
@@ -304,13 +315,8 @@ class Pairs(eqx.Module):
         (no smaller list: its segment sums do not depend on the slot count), never an overflow."""
         if not self.dense:
             return Pairs(j=self.j, i=self.i, valid=self.valid & keep, n=self.n), jnp.zeros((), bool)
-        keep = keep & self.valid
-        n = self.j.shape[0]
-        count = _running_count(keep)
-        slot = jnp.where(keep, jnp.minimum(count - 1, capacity), capacity)
-        j = jnp.full((n, capacity + 1), self.n, self.j.dtype).at[jnp.arange(n)[:, None], slot].set(self.j)
-        j = j[:, :capacity]
-        return Pairs(j=j, i=None, valid=j < self.n, n=self.n), jnp.max(count[:, -1]) > capacity
+        j, lost = _compact_rows(keep & self.valid, self.j, capacity, self.n)
+        return Pairs(j=j, i=None, valid=j < self.n, n=self.n), lost
 
 
 def pairs_of(nbrs: NeighborList) -> Pairs:
@@ -434,13 +440,10 @@ class NeighborSearch(eqx.Module):
         d = self.space.displacement_fn(internal[:, None, :], other)
         r = self.cutoff + self.skin
         ok = (dot(d, d) < r * r) & (ids < n) & (ids != jnp.arange(n, dtype=ids.dtype)[:, None])
-        k = nbrs.max_occupancy
-        count = _running_count(ok)
-        slot = jnp.where(ok, jnp.minimum(count - 1, k), k)
-        idx = jnp.full((n, k + 1), n, nbrs.idx.dtype).at[jnp.arange(n)[:, None], slot].set(ids.astype(nbrs.idx.dtype))
+        idx, lost = _compact_rows(ok, ids.astype(nbrs.idx.dtype), nbrs.max_occupancy, n)
         err = nbrs.error.update(pec.CELL_LIST_OVERFLOW, cl.did_buffer_overflow)
-        err = err.update(pec.NEIGHBOR_LIST_OVERFLOW, jnp.max(count[:, -1]) > k)
-        return dataclasses.replace(nbrs, idx=idx[:, :k], reference_position=internal, error=err)
+        err = err.update(pec.NEIGHBOR_LIST_OVERFLOW, lost)
+        return dataclasses.replace(nbrs, idx=idx, reference_position=internal, error=err)
 
 
 def neighbor_search(

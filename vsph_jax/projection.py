@@ -102,7 +102,7 @@ from .lagrangian import (System, constraint_density, density, external_energy, f
 from .neighbors import NeighborList, NeighborSearch, did_overflow, pairs_of
 from .particles import State
 
-__all__ = ["LinearSolver", "ConjugateGradient", "default_solver", "DenseSolve", "SolveInfo", "STABILIZATION", "fractional_step", "PressureSystem",
+__all__ = ["LinearSolver", "ConjugateGradient", "default_solver", "step_pairs", "support_capacity", "DenseSolve", "SolveInfo", "STABILIZATION", "fractional_step", "PressureSystem",
            "pressure_system", "check_model", "compliance", "explicit_force"]
 
 
@@ -372,6 +372,19 @@ def support_capacity(slots: int, cutoff: float, skin: float, dim: int, headroom:
     return min(slots, int(math.ceil(slots * (cutoff / (cutoff + skin)) ** dim * headroom)))
 
 
+def step_pairs(x, pairs, system: System, neighbor: NeighborSearch):
+    """The pairs a step sums over at ``x``: a dense list's pairs within the kernel support in
+    :func:`support_capacity` slots (:func:`~vsph_jax.density.support_pairs`), and whether a row had more; a
+    sparse list's pairs as they are."""
+    n, slots = pairs.j.shape if pairs.dense else (0, 0)
+    # jax-md caps a dense list at N - 1 slots (every other particle): there the list has no head room to
+    # grow into, and a capacity in proportion to the volumes could overflow for good (a 5 x 5 periodic box)
+    if not pairs.dense or slots >= n - 1:
+        return pairs, jnp.zeros((), bool)
+    capacity = support_capacity(slots, neighbor.cutoff, neighbor.skin, x.shape[-1])
+    return support_pairs(x, pairs, system.space, system.model.kernel, system.model.h, capacity)
+
+
 def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None, constraint: str = "velocity",
                     newton_iterations: int = 3, free_surface_threshold: float = 0.95, theta: float = 1.0,
                     stabilization: float = STABILIZATION, wall_contact: str = "bilateral", density_feedback: float = 0.0,
@@ -499,14 +512,10 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
     if not 0.0 <= free_surface_threshold < 1.0:
         raise ValueError(f"free_surface_threshold={free_surface_threshold!r}; expected a number in [0, 1)")
     def at_support(x, pairs, system):
-        """The step's pairs within the kernel support (see ``compact_pairs``) and whether a row overflowed."""
-        n, slots = pairs.j.shape if pairs.dense else (0, 0)
-        # jax-md caps a dense list at N - 1 slots (every other particle): there the list has no head room to
-        # grow into, and a capacity in proportion to the volumes could overflow for good (a 5 x 5 periodic box)
-        if not (compact_pairs and pairs.dense) or slots >= n - 1:
+        """The step's pairs (see ``compact_pairs``) and whether a row overflowed."""
+        if not compact_pairs:
             return pairs, jnp.zeros((), bool)
-        capacity = support_capacity(slots, neighbor.cutoff, neighbor.skin, x.shape[-1])
-        return support_pairs(x, pairs, system.space, system.model.kernel, system.model.h, capacity)
+        return step_pairs(x, pairs, system, neighbor)
 
     def get_solver(dtype):
         return default_solver(dtype) if solver is None else solver
