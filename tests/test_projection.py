@@ -10,7 +10,7 @@ import pytest
 
 from vsph_jax import driver, scenes
 from vsph_jax.lagrangian import discrete_lagrangian_fractional, pressure_energy
-from vsph_jax.neighbors import neighbor_search, pairs_of
+from vsph_jax.neighbors import make_space, neighbor_search, pairs_of
 from vsph_jax.particles import FLUID
 from vsph_jax.projection import ConjugateGradient, DenseSolve, fractional_step, pressure_system, support_capacity
 
@@ -254,6 +254,35 @@ def test_step_on_support_pairs_equals_step_on_whole_list(options):
     np.testing.assert_allclose(np.asarray(b.velocity), np.asarray(a.velocity), rtol=0, atol=1e-6 * speed)
     np.testing.assert_allclose(np.asarray(b.pressure), np.asarray(a.pressure), rtol=0,
                                atol=1e-6 * float(jnp.abs(a.pressure).max()))
+
+
+def _lattice_count(radius, dim):
+    """Neighbours of a lattice site (unit spacing) nearer than ``radius``, itself left out."""
+    m = int(radius) + 1
+    g = np.stack(np.meshgrid(*[np.arange(-m, m + 1)] * dim, indexing="ij"), -1).reshape(-1, dim)
+    d2 = (g**2).sum(-1)
+    return int(((d2 < radius**2) & (d2 > 0)).sum())
+
+
+def test_support_capacity_has_head_room_over_a_lattice():
+    """For every h/dx the scenes allow, in 2D and 3D, with the projection's skin (0.6 h) and the list's own head
+    room (jax-md: slots = int(occupancy x capacity multiplier)), the support's capacity exceeds a lattice's count
+    within 2h by 1.1 times at least. The slot model is checked against an allocated list first."""
+    h_factor, dx = 1.3, 0.01
+    n = 12
+    grid = np.stack(np.meshgrid(np.arange(n), np.arange(n), indexing="ij"), -1).reshape(-1, 2) * dx
+    space = make_space((0.0, 0.0), (n * dx, n * dx), periodic=(True, True), margin=0.0)
+    search = neighbor_search(space, 2 * h_factor * dx, 0.6 * h_factor * dx)
+    nbrs = search.allocate(jnp.asarray(grid))
+    assert nbrs.idx.shape[1] == int(_lattice_count(2.6 * h_factor, 2) * search.capacity_multiplier)
+    lo, hi = scenes.H_FACTOR_RANGE
+    for dim in (2, 3):
+        for hf in np.linspace(lo, hi, 101):
+            slots = int(_lattice_count(2.6 * hf, dim) * search.capacity_multiplier)
+            within = _lattice_count(2 * hf, dim)
+            capacity = support_capacity(slots, 2 * hf, 0.6 * hf, dim)
+            assert capacity >= 1.1 * within, (dim, hf, slots, within, capacity)
+            assert capacity % 8 == 0 or capacity == slots
 
 
 def test_step_reports_an_overflow_of_the_support_pairs(monkeypatch):
