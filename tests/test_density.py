@@ -150,6 +150,18 @@ def test_dense_rebuild_equals_jax_md(dim, periodic):
     np.testing.assert_array_equal(np.asarray(ours.idx), np.asarray(theirs.idx))
     np.testing.assert_array_equal(np.asarray(ours.reference_position), np.asarray(theirs.reference_position))
     np.testing.assert_array_equal(np.asarray(search.update(x1, nbrs).idx), np.asarray(theirs.idx))  # via update
+    # the compiled allocation (NeighborSearch._allocate_dense) equals jax-md's eager one, with and without
+    # extra capacity, on the lattice and on the jittered positions
+    for x, extra in ((x0, 16), (x0, 0), (x1, 3)):
+        mine = search.allocate(x, extra_capacity=extra)
+        with jax.numpy_rank_promotion("allow"):
+            ref = search._fns.allocate(space.internal(x), extra_capacity=extra)
+        for field in ("max_occupancy", "cell_list_capacity", "cell_size", "format"):
+            assert getattr(mine, field) == getattr(ref, field), (field, extra)
+        for field in ("idx", "reference_position"):
+            np.testing.assert_array_equal(np.asarray(getattr(mine, field)), np.asarray(getattr(ref, field)))
+        assert int(mine.error.code) == int(ref.error.code)
+        assert mine.cell_list_fn is not None
     # cut the capacity below the occupancy: both must report the overflow (never silently drop pairs)
     k = int(np.max(np.sum(np.asarray(theirs.idx) < pos.shape[0], axis=1)))
     small = dataclasses.replace(nbrs, idx=nbrs.idx[:, : k - 2], max_occupancy=k - 2)

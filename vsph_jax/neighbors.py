@@ -29,6 +29,7 @@ References:
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Callable
 
 import equinox as eqx
@@ -368,8 +369,7 @@ def restore(search: "NeighborSearch", data: dict) -> NeighborList:
     if data["format"] != search.format:
         raise ValueError(f"neighbor list snapshot has format={data['format']!r}, the search uses {search.format!r}")
     reference = jnp.asarray(data["reference_position"])
-    with jax.numpy_rank_promotion("allow"):  # reference_position is already in the internal box
-        template = search._fns.allocate(reference)
+    template = search._allocate_internal(reference)  # reference_position is already in the internal box
     return dataclasses.replace(
         template,
         idx=jnp.asarray(data["idx"]),
@@ -391,10 +391,42 @@ class NeighborSearch(eqx.Module):
     _fns: object = eqx.field(static=True)
 
     def allocate(self, position: jax.Array, extra_capacity: int = 0) -> NeighborList:
-        """Build a list with fresh capacity (not jittable)."""
-        internal = self.space.internal(position)
+        """Build a list with fresh capacity (not jittable).
+
+        A dense list with a cell list is built by :meth:`_allocate_dense`, the rest by jax-md's allocate.
+        """
+        return self._allocate_internal(self.space.internal(position), extra_capacity)
+
+    def _allocate_internal(self, internal: jax.Array, extra_capacity: int = 0) -> NeighborList:
+        r = self.cutoff + self.skin
+        if self.format == "dense" and bool(jnp.all(r < jnp.asarray(self.space.box) / 3.0)):
+            return self._allocate_dense(internal, extra_capacity)
         with jax.numpy_rank_promotion("allow"):  # jax-md relies on implicit rank promotion
             return self._fns.allocate(internal, extra_capacity=extra_capacity)
+
+    def _allocate_dense(self, internal: jax.Array, extra_capacity: int) -> NeighborList:
+        """jax-md's dense allocation with its cell list, in three compiled functions instead of op by op.
+
+        jax-md allocates eagerly: each of its operations is compiled on its own the first time it meets a
+        shape, about 130 compilations and 3.7 s for SPlisHSPlasH's dam break in a fresh process (0.08 s for a
+        second allocation at the same shapes), and a scene build allocates once more for its wall densities.
+        Here the same three stages each run compiled: the cell occupancy (jax-md's ``count_cell_filling``)
+        gives the cell capacity, the candidates of the 3^d cells within ``cutoff + skin`` give the
+        occupancy, and :meth:`_rebuild_dense` fills the list. Capacities, pairs, their order, reference
+        position and error code equal jax-md's allocation's (tested); only the list's ``update_fn`` is
+        jax-md's update for this search rather than its inner function (the same function of the list).
+        """
+        partition, _ = _jax_md()
+        n = internal.shape[0]
+        cl_fn, filling, occupancy, rebuild = _dense_allocator(self)
+        cell_capacity = int(int(filling(internal)) * self.capacity_multiplier) + extra_capacity
+        candidates = 3 ** internal.shape[1] * cell_capacity
+        occupied = int(occupancy(internal, cell_capacity))
+        slots = min(int(occupied * self.capacity_multiplier + extra_capacity), candidates, n - 1)
+        template = partition.NeighborList(
+            jnp.full((n, slots), n, jnp.int32), internal, partition.PartitionError(jnp.zeros((), jnp.uint8)),
+            cell_capacity, slots, partition.NeighborListFormat.Dense, self.cutoff + self.skin, cl_fn, self._fns.update)
+        return rebuild(internal, template)
 
     def update(self, position: jax.Array, nbrs: NeighborList) -> NeighborList:
         """Refresh the list (jittable); rebuilds only when a particle moved > skin/2.
@@ -412,6 +444,24 @@ class NeighborSearch(eqx.Module):
         with jax.numpy_rank_promotion("allow"):
             return self._fns.update(internal, nbrs)
 
+    def _dense_candidates(self, internal: jax.Array, cl) -> tuple[jax.Array, jax.Array]:
+        """The candidates of each particle's 3^d cells in jax-md's order (the cells of its
+        ``_neighboring_cells_arr``, each cell's slots in turn), (N, 3^d x cell capacity) ids, and which are
+        other particles within ``cutoff + skin``."""
+        n, dim = internal.shape
+        cap = cl.id_buffer.shape[dim]
+        buf_shape = cl.id_buffer.shape[:dim]
+        cells_per_side = jnp.asarray(buf_shape[::-1], jnp.int32).reshape(1, 1, dim)
+        shifts = np.stack(np.meshgrid(*([np.arange(-1, 2)] * dim), indexing="ij"), axis=-1).reshape(-1, dim)
+        cell = jnp.mod(cl.particle_cell_id[:, None, :] + jnp.asarray(shifts, jnp.int32)[None], cells_per_side)
+        hash_mult = np.cumprod([1] + [buf_shape[dim - i] for i in range(1, dim)])
+        cell_1d = jnp.sum(cell * jnp.asarray(hash_mult, jnp.int32).reshape(1, 1, dim), axis=2).reshape(-1)
+        ids = cl.id_buffer.reshape((-1, cap))[cell_1d].reshape(n, -1)
+        other = cl.position_buffer.reshape((-1, cap, dim))[cell_1d].reshape(n, -1, dim)
+        d = self.space.displacement_fn(internal[:, None, :], other)
+        r = self.cutoff + self.skin
+        return ids, (dot(d, d) < r * r) & (ids < n) & (ids != jnp.arange(n, dtype=ids.dtype)[:, None])
+
     def _rebuild_dense(self, internal: jax.Array, nbrs: NeighborList) -> NeighborList:
         """jax-md's dense rebuild with its cell list, computing each candidate's distance once.
 
@@ -427,23 +477,35 @@ class NeighborSearch(eqx.Module):
         pec = partition.PartitionErrorCode
         with jax.numpy_rank_promotion("allow"):  # jax-md relies on implicit rank promotion
             cl = nbrs.cell_list_fn.update(internal, nbrs.cell_list_capacity)
-        n, dim = internal.shape
-        cap = cl.id_buffer.shape[dim]
-        buf_shape = cl.id_buffer.shape[:dim]
-        cells_per_side = jnp.asarray(buf_shape[::-1], jnp.int32).reshape(1, 1, dim)
-        shifts = np.stack(np.meshgrid(*([np.arange(-1, 2)] * dim), indexing="ij"), axis=-1).reshape(-1, dim)
-        cell = jnp.mod(cl.particle_cell_id[:, None, :] + jnp.asarray(shifts, jnp.int32)[None], cells_per_side)
-        hash_mult = np.cumprod([1] + [buf_shape[dim - i] for i in range(1, dim)])
-        cell_1d = jnp.sum(cell * jnp.asarray(hash_mult, jnp.int32).reshape(1, 1, dim), axis=2).reshape(-1)
-        ids = cl.id_buffer.reshape((-1, cap))[cell_1d].reshape(n, -1)
-        other = cl.position_buffer.reshape((-1, cap, dim))[cell_1d].reshape(n, -1, dim)
-        d = self.space.displacement_fn(internal[:, None, :], other)
-        r = self.cutoff + self.skin
-        ok = (dot(d, d) < r * r) & (ids < n) & (ids != jnp.arange(n, dtype=ids.dtype)[:, None])
+        n = internal.shape[0]
+        ids, ok = self._dense_candidates(internal, cl)
         idx, lost = _compact_rows(ok, ids.astype(nbrs.idx.dtype), nbrs.max_occupancy, n)
         err = nbrs.error.update(pec.CELL_LIST_OVERFLOW, cl.did_buffer_overflow)
         err = err.update(pec.NEIGHBOR_LIST_OVERFLOW, lost)
         return dataclasses.replace(nbrs, idx=idx, reference_position=internal, error=err)
+
+
+@functools.lru_cache(maxsize=64)
+def _dense_allocator(search: NeighborSearch):
+    """The compiled stages of :meth:`NeighborSearch._allocate_dense` for one search, kept so that a second
+    allocation at the same shapes compiles nothing: jax-md's cell-list functions (one object, so lists
+    allocated by one search share their tree structure), the cell occupancy's maximum, the occupancy of the
+    candidates within ``cutoff + skin`` for a given cell capacity, and the dense rebuild."""
+    partition, _ = _jax_md()
+    r = search.cutoff + search.skin
+    box = np.array(jnp.asarray(search.space.box)).reshape(1, -1)  # as jax-md's cell_list takes it
+    cl_fn = partition.cell_list(jnp.asarray(search.space.box), r, search.capacity_multiplier)
+
+    def occupancy(p, cell_capacity):
+        with jax.numpy_rank_promotion("allow"):  # jax-md relies on implicit rank promotion
+            cl = cl_fn.update(p, cell_capacity)
+        return jnp.max(jnp.sum(search._dense_candidates(p, cl)[1], axis=1))
+
+    def filling(p):
+        with jax.numpy_rank_promotion("allow"):
+            return jnp.max(partition.count_cell_filling(p, box, r))
+
+    return cl_fn, jax.jit(filling), jax.jit(occupancy, static_argnums=1), jax.jit(search._rebuild_dense)
 
 
 def neighbor_search(
