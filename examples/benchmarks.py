@@ -437,7 +437,7 @@ def _measure_throughput(method: str, n: int, dim: int, steps: int, repeats: int,
     scene = scenes.apply_overrides(scenes.preset(name), {"dx": str(1.0 / n)})
     setup = scenes.build(scene, dtype=getattr(jnp, dtype), method=method)
     system = setup.system
-    search = neighbor_search(system.space, setup.cutoff, setup.skin, format="dense" if method == "isph" else "sparse")
+    search = neighbor_search(system.space, setup.cutoff, setup.skin, format=driver.DEFAULT_FORMAT[method])
     t0 = time.perf_counter()
     nbrs = search.allocate(setup.state.position)
     allocate_s = time.perf_counter() - t0

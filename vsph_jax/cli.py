@@ -40,7 +40,7 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--dtype", default=None, choices=["float32", "float64"], help="default float32")
     run.add_argument("--frame-interval", type=float, help="time between frames (s)")
     run.add_argument("--neighbor-format", default=None, choices=["dense", "sparse"],
-                     help="jax-md neighbour-list format (default: sparse for wcsph, dense for isph, each measured faster)")
+                     help="jax-md neighbour-list format (default: dense, measured faster for both methods)")
     run.add_argument("--no-vtk", action="store_true", help="write .npz frames only")
     run.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     run.add_argument("--checkpoint-every", type=int, default=None, metavar="N",

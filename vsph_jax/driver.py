@@ -205,10 +205,12 @@ def _host_state(state: State) -> dict:
             for f in dataclasses.fields(state)}
 
 
-# Measured (README, "Benchmarks"): the explicit step is ~1.3x faster with the sparse list (its
-# reverse-mode forces scatter either way); the projection's CG applies the linearised operator ~13
-# times a step and is ~1.6x faster with the dense list (gathers; 62 ms against 100 ms a step at 4,851).
-DEFAULT_FORMAT = {"wcsph": "sparse", "isph": "dense"}
+# Measured (README, "Benchmarks"): the dense list for both. The explicit step was ~1.3x faster with the
+# sparse list on 2026-12-13; after the dense path's contractions and compiled rebuild and allocation, on
+# 2026-12-17 the default dam break ran 0.58-0.69 of sparse's run time (three pairs in turn) and the periodic
+# box at 10^5 particles 0.69-0.77 of its step time (10^4: 0.82-1.15, two runs). The projection's CG applies the
+# linearised operator ~13 times a step and is ~1.6x faster with the dense list (gathers).
+DEFAULT_FORMAT = {"wcsph": "dense", "isph": "dense"}
 
 
 def simulate(
