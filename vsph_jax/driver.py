@@ -241,8 +241,8 @@ def simulate(
         setup: from :func:`vsph_jax.scenes.build`.
         method: ``"wcsph"`` (explicit, eq. 10) or ``"isph"`` (the projection).
         t_end, frame_interval: override the scene's.
-        neighbor_format: ``"dense"`` or ``"sparse"``; default :data:`DEFAULT_FORMAT` of the method
-            (sparse for the explicit step, dense for the projection: README, "Benchmarks").
+        neighbor_format: ``"dense"`` or ``"sparse"``; default: the checkpoint's when resuming, else
+            :data:`DEFAULT_FORMAT` of the method (dense for both: README, "Benchmarks").
         nbrs: an already allocated neighbour list (e.g. a deliberately small one); its
             format then overrides ``neighbor_format``.
         on_frame: ``callback(index, frame_dict)`` at t = 0 and every frame interval.
@@ -301,7 +301,9 @@ def simulate(
     if nbrs is not None:
         neighbor_format = format_of(nbrs)
     elif neighbor_format is None:
-        neighbor_format = DEFAULT_FORMAT.get(method, "sparse")
+        # resuming: the checkpoint's format (one written while sparse was the explicit scheme's default resumes)
+        saved = resume.config.get("neighbor_format") if resume is not None else None
+        neighbor_format = saved if saved in ("dense", "sparse") else DEFAULT_FORMAT.get(method, "dense")
     config = run_config(setup, method, t_end, frame_interval, neighbor_format, max_chunk, float(tolerance), adaptive,
                         max_halvings, custom_system, projection_options)
     if energy_tolerance is not None:
