@@ -388,6 +388,7 @@ class NeighborSearch(eqx.Module):
     skin: float = eqx.field(static=True)
     format: str = eqx.field(static=True)
     capacity_multiplier: float = eqx.field(static=True)
+    cell_list: bool = eqx.field(static=True)  # whether jax-md's cell list is used (decided once, in neighbor_search)
     _fns: object = eqx.field(static=True)
 
     def allocate(self, position: jax.Array, extra_capacity: int = 0) -> NeighborList:
@@ -398,8 +399,7 @@ class NeighborSearch(eqx.Module):
         return self._allocate_internal(self.space.internal(position), extra_capacity)
 
     def _allocate_internal(self, internal: jax.Array, extra_capacity: int = 0) -> NeighborList:
-        r = self.cutoff + self.skin
-        if self.format == "dense" and bool(jnp.all(r < jnp.asarray(self.space.box) / 3.0)):
+        if self.format == "dense" and self.cell_list:
             return self._allocate_dense(internal, extra_capacity)
         with jax.numpy_rank_promotion("allow"):  # jax-md relies on implicit rank promotion
             return self._fns.allocate(internal, extra_capacity=extra_capacity)
@@ -536,8 +536,8 @@ def neighbor_search(
     partition, _ = _jax_md()
     box = np.asarray(space.box)
     r = cutoff + skin
-    # jax-md's cell list needs at least three cells per side.
-    disable_cell_list = bool(np.any(box < 3.0 * r))
+    # jax-md's cell list needs at least three cells per side: its own test (``all(r < box / 3)``), made once here
+    cell_list = bool(np.all(r < box / 3.0))
     fmt = partition.NeighborListFormat.Dense if format == "dense" else partition.NeighborListFormat.Sparse
     fns = partition.neighbor_list(
         space.displacement_fn,
@@ -545,7 +545,7 @@ def neighbor_search(
         r_cutoff=cutoff,
         dr_threshold=skin,
         capacity_multiplier=capacity_multiplier,
-        disable_cell_list=disable_cell_list,
+        disable_cell_list=not cell_list,
         format=fmt,
     )
-    return NeighborSearch(space, float(cutoff), float(skin), format, float(capacity_multiplier), fns)
+    return NeighborSearch(space, float(cutoff), float(skin), format, float(capacity_multiplier), cell_list, fns)

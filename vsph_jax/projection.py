@@ -368,12 +368,13 @@ def support_capacity(slots: int, cutoff: float, skin: float, dim: int, headroom:
     SPlisHSPlasH's dam break (6,519 particles, dense list of 48 slots, skin 0.6 h): 39 pairs at most
     within reach, 24 at most within the support, capacity 32. Lattice counts do not follow the volumes
     exactly: at h = 1.12 dx a 2D lattice has 20 pairs within 2h where 1.1 times the volume ratio gives 20
-    slots (review, 2026-12-17). Rounded up to a multiple of 8, the capacity exceeds a lattice's count within 2h
-    by 1.11 times at least for every h/dx the scenes allow (1.0-2.0, 2D and 3D, skin 0.6 h; a test checks it),
-    where a head room of 1.2 rounded to 4 slots gave the dam break 36 slots. XLA on this CPU runs rows of odd length badly (the dam break's step at t = 0.31 s against
-    the whole list, one process, 12-30 rounds: 32 slots 0.79-0.84 of its time, 35 slots 1.09-1.20, 36 slots
-    0.91-0.96, 40 slots 0.97). A row with more pairs than the capacity is an overflow: the driver reallocates a
-    larger list, whose capacity grows with it."""
+    slots (review, 2026-12-17). Rounded up to a multiple of 8, the capacity exceeds a lattice's count within
+    2h by 1.11 times at least for every h/dx the scenes allow (1.0-2.0, 2D and 3D, skin 0.6 h; a test checks
+    it), where a head room of 1.2 rounded to 4 slots gave the dam break 36 slots. XLA on this CPU runs rows
+    of odd length badly (the dam break's step at t = 0.31 s against the whole list, one process, 12-30
+    rounds: 32 slots 0.79-0.84 of its time, 35 slots 1.09-1.20, 36 slots 0.91-0.96, 40 slots 0.97). A row
+    with more pairs than the capacity is an overflow: the driver reallocates a larger list, whose capacity
+    grows with it."""
     wanted = int(math.ceil(slots * (cutoff / (cutoff + skin)) ** dim * headroom))
     return min(slots, -(-wanted // 8) * 8)
 
