@@ -507,34 +507,53 @@ def _first_step_time() -> dict:
 
 
 def throughput(args) -> dict:
+    """Microseconds per particle-step against N, each size in a fresh process (its compile time and peak memory
+    its own). The sizes run in ``args.sweeps`` sweeps in turn (all sizes, then all again): this machine has slow
+    phases lasting minutes (2026-12-17: WCSPH at 1,058 particles 4.32 us in one sweep, 2.26 us minutes later),
+    and a slow phase within one sweep would read as a size's cost; each size's row keeps its median over the
+    sweeps, the sweeps' own values beside it."""
     if args.small:
         sizes = {"wcsph": [10, 14], "isph": [10, 14]}
         three_d, steps, repeats = 5, 3, 2
     else:
         sizes = {"wcsph": [16, 32, 71, 160, 316], "isph": [16, 32, 71, 160, 316]}
         three_d, steps, repeats = 20, 10, 3
+    sweeps = args.sweeps if args.sweeps is not None else (1 if args.small else 3)
+    runs = {}
+    for sweep in range(sweeps):
+        for method in args.methods:
+            for n in sizes[method] + [("3d", three_d)]:
+                dim, res = (3, n[1]) if isinstance(n, tuple) else (2, n)
+                steps_here = steps if res < 200 else max(2, steps // 3)
+                code = (f"import json, sys; sys.path.insert(0, {str(HERE)!r}); import benchmarks as b; "
+                        f"print('ROW', json.dumps(b._measure_throughput({method!r}, {res}, {dim}, {steps_here}, "
+                        f"{repeats}, {args.dtype!r})))")
+                try:
+                    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=400)
+                    line = [x for x in proc.stdout.splitlines() if x.startswith("ROW ")]
+                    if proc.returncode != 0 or not line:
+                        row = {"method": method, "dimension": dim, "resolution": res,
+                               "error": (proc.stderr.strip().splitlines() or ["?"])[-1]}
+                    else:
+                        row = json.loads(line[0][4:])
+                except subprocess.TimeoutExpired:
+                    row = {"method": method, "dimension": dim, "resolution": res, "error": "timed out after 400 s"}
+                runs.setdefault((method, dim, res), []).append(row)
+                print(f"sweep {sweep + 1}/{sweeps}", json.dumps(row), flush=True)
     rows = []
-    for method in args.methods:
-        for n in sizes[method] + [("3d", three_d)]:
-            dim, res = (3, n[1]) if isinstance(n, tuple) else (2, n)
-            steps_here = steps if res < 200 else max(2, steps // 3)
-            code = (f"import json, sys; sys.path.insert(0, {str(HERE)!r}); import benchmarks as b; "
-                    f"print('ROW', json.dumps(b._measure_throughput({method!r}, {res}, {dim}, {steps_here}, "
-                    f"{repeats}, {args.dtype!r})))")
-            try:
-                proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=400)
-            except subprocess.TimeoutExpired:
-                rows.append({"method": method, "dimension": dim, "resolution": res, "error": "timed out after 400 s"})
-                print(json.dumps(rows[-1]), flush=True)
-                continue
-            line = [x for x in proc.stdout.splitlines() if x.startswith("ROW ")]
-            if proc.returncode != 0 or not line:
-                row = {"method": method, "dimension": dim, "resolution": res,
-                       "error": (proc.stderr.strip().splitlines() or ["?"])[-1]}
-            else:
-                row = json.loads(line[0][4:])
-            rows.append(row)
-            print(json.dumps(row), flush=True)
+    for group in runs.values():
+        good = [r for r in group if "us_per_particle_step" in r]
+        if not good:
+            rows.append(group[-1])
+            continue
+        row = dict(good[0])
+        us = [r["us_per_particle_step"] for r in good]
+        row.update(us_per_particle_step=float(np.median(us)), us_per_particle_step_sweeps=us,
+                   step_ms_median=float(np.median([r["step_ms_median"] for r in good])),
+                   compile_s=float(np.median([r["compile_s"] for r in good])),
+                   peak_rss_mb=max(r["peak_rss_mb"] for r in good), sweeps=len(good))
+        row["particle_steps_per_s"] = 1e6 / row["us_per_particle_step"]
+        rows.append(row)
     first = _first_step_time()
     print("first step:", first, flush=True)
     flat = {}
@@ -966,6 +985,8 @@ def main(argv=None):
     ap.add_argument("--methods", nargs="+", default=["wcsph", "isph"], choices=("wcsph", "isph"))
     ap.add_argument("--dtype", default="float32", choices=("float32", "float64"))
     ap.add_argument("--small", action="store_true", help="tiny sizes (the test suite)")
+    ap.add_argument("--sweeps", type=int, default=None, help="throughput: sweeps over the sizes, in turn (default 3; "
+                    "1 with --small); each size's median is kept")
     ap.add_argument("--cases", nargs="+", default=["dam_break", "taylor_green"], choices=("dam_break", "taylor_green"),
                     help="chart, stability, peers: the cases to run (with --merge the others' stored runs are kept)")
     ap.add_argument("--install", action="store_true", help="peers: install each peer into its own venv first")
