@@ -44,7 +44,7 @@ from .checkpoint import Checkpoint, CheckpointError
 from .diagnostics import DENSITY_TOLERANCE, FAULTS, FaultCheck, reduce_stats
 from .explicit import central_difference
 from .lagrangian import System, density, pressure
-from .neighbors import NeighborSearch, format_of, neighbor_search, pairs_of, restore, snapshot
+from .neighbors import FORMATS, NeighborSearch, format_of, neighbor_search, pairs_of, restore, snapshot
 from .particles import State
 from .scenes import Setup, scene_to_dict
 
@@ -303,7 +303,7 @@ def simulate(
     elif neighbor_format is None:
         # resuming: the checkpoint's format (one written while sparse was the explicit scheme's default resumes)
         saved = resume.config.get("neighbor_format") if resume is not None else None
-        neighbor_format = saved if saved in ("dense", "sparse") else DEFAULT_FORMAT.get(method, "dense")
+        neighbor_format = saved if saved in FORMATS else DEFAULT_FORMAT.get(method, "dense")
     config = run_config(setup, method, t_end, frame_interval, neighbor_format, max_chunk, float(tolerance), adaptive,
                         max_halvings, custom_system, projection_options)
     if energy_tolerance is not None:
