@@ -2,9 +2,10 @@
 
 Each script exits 1 when it misses its stated tolerance (the scripts check it themselves, from the
 recovered value against the truth they were given), so these tests pass only if the fit works. The
-dam break runs the explicit scheme (the projection's small fit takes 3 min here); the control problem
-the projection, with 5 L-BFGS iterations (its miss is within dx/4 from the fourth; the default 20 spend
-their time on the penalty's plateau).
+dam break runs the explicit scheme (the projection's small fit takes 3 min here) with 5 L-BFGS iterations
+(g = 9.842 from the fifth, 0.3 % off; the fourth 9.825, the third 10.09, 2.8 % and outside the 2 %); the
+control problem the projection, with 5 L-BFGS iterations (its miss is within dx/4 from the fourth; the
+default 20 spend their time on the penalty's plateau).
 """
 from __future__ import annotations
 
@@ -31,8 +32,8 @@ def run_example(name, argv, tmp_path):
 
 
 def test_identify_dam_break_small(tmp_path):
-    code, record = run_example("identify_dam_break", ["--method", "wcsph", "--true", "9.81", "--guess", "6"],
-                               tmp_path)
+    code, record = run_example("identify_dam_break",
+                               ["--method", "wcsph", "--true", "9.81", "--guess", "6", "--iterations", "5"], tmp_path)
     assert code == 0, record
     assert abs(record["recovered"] - 9.81) / 9.81 <= record["tolerance"], record
 

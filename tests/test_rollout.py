@@ -201,6 +201,10 @@ def test_symmetric_adjoint_equals_autodiff(problems):
     for obs, loss_fn in ((observe, loss_of), (observe_pressure, loss_of_pressure)):
         grads, values = [], []
         for step_fn in (prob.step_fn, sym_step):
+            if step_fn is prob.step_fn and obs is observe:  # the shared problem's loss and gradient, compiled
+                values.append(float(prob.loss(prob.values)))
+                grads.append(prob.grad(prob.values))
+                continue
             roll = rollout.rollout(step_fn, N_STEPS, observe=obs, every=EVERY)
 
             def loss(values, roll=roll):
@@ -314,10 +318,10 @@ def test_ensemble_vmap_equals_loop(problems):
         return prob.loss_fn(dict(prob.values, viscosity=nu))
 
     batched = jax.jit(rollout.ensemble(jax.value_and_grad(loss)))(nus)
-    for k, nu in enumerate(nus):
-        value, grad = jax.jit(jax.value_and_grad(loss))(nu)
-        np.testing.assert_allclose(batched[0][k], value, rtol=1e-12)
-        np.testing.assert_allclose(batched[1][k], grad, rtol=1e-10)
+    for k, nu in enumerate(nus):  # one member at a time, with the shared problem's compiled loss and gradient
+        values = dict(prob.values, viscosity=nu)
+        np.testing.assert_allclose(batched[0][k], prob.loss(values), rtol=1e-12)
+        np.testing.assert_allclose(batched[1][k], prob.grad(values)["viscosity"], rtol=1e-10)
 
 
 def test_rollout_argument_errors(problems):

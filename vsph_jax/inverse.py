@@ -25,7 +25,9 @@ Contract:
 
     * :func:`fit` runs an optax optimiser on ``loss(rollout(apply(theta)))``, with the host-side
       neighbour-list rule of :func:`vsph_jax.rollout.run` at every iteration: a list that
-      overflows at the current parameters is reallocated and the iteration redone.
+      overflows at the current parameters is reallocated and the iteration redone. With a line
+      search (``optax.lbfgs``) it reuses the line search's value and gradient at the accepted
+      point, and the line search rejects trials whose rollout overflowed or went non-finite.
 
 References:
     Kulasegaram & Bonet (the model whose parameters these are); Holl, Koltun & Thuerey,
@@ -249,10 +251,14 @@ def soft_front(position, mask, sharpness, axis=0):
 
 @dataclass
 class FitResult:
+    """What :func:`fit` returns; ``evaluations`` counts the rollouts differentiated (the loop's and the
+    line search's trials)."""
+
     theta: object
     history: list = field(default_factory=list)
     nbrs: object = None
     wall_time_s: float = 0.0
+    evaluations: int = 0
 
 
 def fit(rollout_fn: Callable, apply_fn: Callable, loss_fn: Callable, theta, state: State, system: System, dt,
@@ -275,9 +281,24 @@ def fit(rollout_fn: Callable, apply_fn: Callable, loss_fn: Callable, theta, stat
         tol_loss: stop early when the loss falls below it (the loop also stops when an update no
             longer moves theta, 1e-10 relative).
 
+    Line searches. An optimiser that takes ``value_fn`` (``optax.lbfgs``: its zoom line search)
+    evaluates the loss and its gradient at the point it accepts and keeps both in its state
+    (``value``, ``grad``): the next iteration takes them from there, as
+    ``optax.value_and_grad_from_state`` does, instead of running the rollout and its gradient
+    again (one rollout gradient an iteration fewer: half of them where the line search accepts its
+    first trial). So that the stored value can be trusted, the line search's loss is ``inf`` where
+    its rollout overflowed the neighbour list, went non-finite or (``check_solver``) missed its
+    solver tolerance: it never accepts such a point, and steps shorter. A trial that overflowed
+    also gives the list more room for the iterations after it (at most
+    ``rollout.MAX_REALLOCATIONS`` times in a fit; then :class:`~vsph_jax.rollout.RolloutError`
+    asks for a larger ``extra_capacity``). A stored value that is not finite (no trial was) is
+    evaluated anew. As with ``optax.value_and_grad_from_state``, the line search must be the
+    optimiser's last transformation (its accepted point is then ``theta + updates``).
+
     Returns:
-        :class:`FitResult` with the final ``theta`` and a history of ``{"iteration", "loss",
-        "theta"}`` (theta as nested lists). Raises :class:`~vsph_jax.rollout.RolloutError` when a
+        :class:`FitResult` with the final ``theta``, a history of ``{"iteration", "loss",
+        "theta"}`` (theta as nested lists) and ``evaluations``, the number of rollout gradients
+        the loop and the line search ran. Raises :class:`~vsph_jax.rollout.RolloutError` when a
         rollout goes non-finite or the list cannot be made large enough.
     """
     if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 0:
@@ -288,10 +309,21 @@ def fit(rollout_fn: Callable, apply_fn: Callable, loss_fn: Callable, theta, stat
         traj = rollout_fn(s, nbrs, sy, dt)
         return loss_fn(traj, th), traj
 
+    def guarded(th, nbrs):
+        """The line search's loss: inf where the rollout is not to be trusted (it then rejects the trial).
+        Each trial reports to the host whether it overflowed the list (``trials``)."""
+        loss, traj = objective(th, nbrs)
+        jax.debug.callback(lambda o: trials.append(bool(o)), traj.overflow)
+        bad = traj.overflow | traj.nonfinite
+        if check_solver:
+            bad = bad | traj.solver_failed
+        return jnp.where(bad, jnp.inf, loss)
+
     value_and_grad = jax.jit(jax.value_and_grad(objective, has_aux=True))
     import optax
 
     extra_args = isinstance(optimizer, optax.GradientTransformationExtraArgs)
+    trials = []  # per line-search evaluation, as it runs: whether it overflowed the list
 
     @jax.jit
     def update(grad, opt_state, theta, loss, nbrs):
@@ -299,12 +331,22 @@ def fit(rollout_fn: Callable, apply_fn: Callable, loss_fn: Callable, theta, stat
         # anew at every iteration (its value_fn is a new closure each time; ~10 s each, measured)
         if extra_args:  # e.g. optax.lbfgs, whose line search evaluates the loss
             return optimizer.update(grad, opt_state, theta, value=loss, grad=grad,
-                                    value_fn=lambda th: objective(th, nbrs)[0])
+                                    value_fn=lambda th: guarded(th, nbrs))
         return optimizer.update(grad, opt_state, theta)
 
     def allocate(th, extra):
         s, _ = apply_fn(th, state, system)
         return search.allocate(s.position, extra_capacity=extra)
+
+    def stored(opt_state):
+        """The (value, grad) a line search kept for its accepted point, or None."""
+        value, grad = optax.tree.get(opt_state, "value", None), optax.tree.get(opt_state, "grad", None)
+        if value is None or grad is None:
+            return None
+        return value, grad
+
+    def finite(loss, grad):
+        return np.isfinite(float(loss)) and all(bool(jnp.all(jnp.isfinite(g))) for g in jax.tree_util.tree_leaves(grad))
 
     t0 = _time.perf_counter()
     nbrs = allocate(theta, extra_capacity)
@@ -312,18 +354,25 @@ def fit(rollout_fn: Callable, apply_fn: Callable, loss_fn: Callable, theta, stat
     opt_state = jax.tree_util.tree_map(lambda a: jnp.array(a, dtype=a.dtype) if isinstance(a, jax.Array) else a,
                                        optimizer.init(theta))
     history = []
+    evaluations = grown = 0
+    reuse = None  # (loss, grad) at theta from the line search
     for it in range(iterations + 1):
-        for retry in range(MAX_REALLOCATIONS + 1):
-            (loss, traj), grad = value_and_grad(theta, nbrs)
-            if not bool(traj.overflow):
-                break
-            if retry == MAX_REALLOCATIONS:
-                raise RolloutError(f"fit: neighbour list still overflows after {MAX_REALLOCATIONS} reallocations "
-                                   f"at iteration {it}")
-            nbrs = allocate(theta, extra_capacity + _grow(nbrs, retry + 1))
-        check(traj, check_solver=check_solver)
+        if reuse is not None:
+            loss, grad = reuse
+        else:
+            for retry in range(MAX_REALLOCATIONS + 1):
+                (loss, traj), grad = value_and_grad(theta, nbrs)
+                evaluations += 1
+                if not bool(traj.overflow):
+                    break
+                if retry == MAX_REALLOCATIONS:
+                    raise RolloutError(f"fit: neighbour list still overflows after {MAX_REALLOCATIONS} "
+                                       f"reallocations at iteration {it}")
+                nbrs = allocate(theta, extra_capacity + _grow(nbrs, retry + 1))
+            check(traj, check_solver=check_solver)
+            dtype = traj.state.position.dtype
         loss = float(loss)
-        if not np.isfinite(loss) or not all(bool(jnp.all(jnp.isfinite(g))) for g in jax.tree_util.tree_leaves(grad)):
+        if not finite(loss, grad):
             raise RolloutError(f"fit: non-finite loss or gradient at iteration {it} (loss {loss})")
         history.append({"iteration": it, "loss": loss,
                         "theta": jax.tree_util.tree_map(lambda a: np.asarray(a).tolist(), theta)})
@@ -331,9 +380,27 @@ def fit(rollout_fn: Callable, apply_fn: Callable, loss_fn: Callable, theta, stat
             callback(it, loss, theta)
         if it == iterations or (tol_loss is not None and loss < tol_loss):
             break
-        updates, opt_state = update(grad, opt_state, theta, jnp.asarray(loss, dtype=traj.state.position.dtype), nbrs)
+        n_trials = len(trials)
+        updates, new_state = update(grad, opt_state, theta, jnp.asarray(loss, dtype=dtype), nbrs)
+        jax.block_until_ready(updates)
+        evaluations += len(trials) - n_trials
+        overflowed = any(trials[n_trials:])
+        if overflowed:
+            # a trial overflowed the list (the line search saw inf there and stepped shorter): more room for
+            # the next iterations, a bounded number of times
+            if grown == MAX_REALLOCATIONS:
+                raise RolloutError(f"fit: the line search's trials overflowed the neighbour list at iteration {it} "
+                                   f"after {MAX_REALLOCATIONS} reallocations; pass a larger extra_capacity "
+                                   f"(now {extra_capacity})")
+            grown += 1
+            nbrs = allocate(theta, extra_capacity + _grow(nbrs, grown))
+        reuse = stored(new_state)
+        if reuse is not None and not finite(*reuse):
+            reuse = None  # no finite trial (non-finite rollouts, a missed solver tolerance): evaluate anew
+        opt_state = new_state
         theta = jax.tree_util.tree_map(lambda a, u: a + u, theta, updates)
-        if all(bool(jnp.all(jnp.abs(u) <= 1e-10 * (1.0 + jnp.abs(a))))
-               for a, u in zip(jax.tree_util.tree_leaves(theta), jax.tree_util.tree_leaves(updates))):
-            break  # converged: the optimiser no longer moves
-    return FitResult(theta=theta, history=history, nbrs=nbrs, wall_time_s=_time.perf_counter() - t0)
+        leaves = zip(jax.tree_util.tree_leaves(theta), jax.tree_util.tree_leaves(updates))
+        if not overflowed and all(bool(jnp.all(jnp.abs(u) <= 1e-10 * (1.0 + jnp.abs(a)))) for a, u in leaves):
+            break  # converged: the optimiser no longer moves (and not because its trials overflowed)
+    return FitResult(theta=theta, history=history, nbrs=nbrs, wall_time_s=_time.perf_counter() - t0,
+                     evaluations=evaluations)
