@@ -3,15 +3,33 @@
 The tolerance table is per dtype; tests that claim float64 round-off use ``TOL``.
 """
 import os
+import shutil
+import tempfile
 
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
-# the CLI's persistent compilation cache stays out of the user's home in tests (test_cli tests it in a tmp folder)
-os.environ.setdefault("VSPH_COMPILATION_CACHE", "off")
+
+# One persistent compilation cache for the whole test run, in a fresh temporary folder: the process that
+# starts pytest makes it and removes it at the end; xdist's workers, the CLI's and notebooks' subprocesses
+# inherit it through the environment. Most of the suite's time is XLA compiling (measured 2026-12-17: 1,402
+# of 2,345 s of test time in backend compiles, 421 s more in tracing and lowering), and tests that build
+# the same program (a CLI run and a scene test of the same preset, the two workers) then compile it once.
+# It starts empty every run: nothing from an earlier run or from the user's cache is read.
+_OWN_CACHE = "VSPH_TEST_XLA_CACHE" not in os.environ
+if _OWN_CACHE:
+    os.environ["VSPH_TEST_XLA_CACHE"] = tempfile.mkdtemp(prefix="vsph_jax_test_xla_")
+os.environ["JAX_COMPILATION_CACHE_DIR"] = os.environ["VSPH_TEST_XLA_CACHE"]
+os.environ["VSPH_COMPILATION_CACHE"] = os.environ["VSPH_TEST_XLA_CACHE"]  # the CLI's own setting (test_cli: a tmp one)
 
 import jax
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
+jax.config.update("jax_compilation_cache_dir", os.environ["VSPH_TEST_XLA_CACHE"])
+
+
+def pytest_unconfigure(config):
+    if _OWN_CACHE and not hasattr(config, "workerinput"):
+        shutil.rmtree(os.environ["VSPH_TEST_XLA_CACHE"], ignore_errors=True)
 
 import jax.numpy as jnp  # noqa: E402
 import pytest  # noqa: E402

@@ -6,6 +6,7 @@ viscosity-identification example in its small mode.
 All in float64 on a small tank (a 0.2 x 0.4 water column at the left of a 0.6 m tank, dx = 0.04:
 50 fluid and 156 wall particles, gravity, laminar and artificial viscosity), 20 steps."""
 import dataclasses
+import json
 import os
 import subprocess
 import sys
@@ -359,7 +360,7 @@ def test_overflow_is_reallocated_and_reported(problems):
 
 
 SHARD_SCRIPT = textwrap.dedent("""
-    import os, sys
+    import json, os, sys
     sys.path.insert(0, os.environ["ROOT"]); sys.path.insert(0, os.path.join(os.environ["ROOT"], "tests"))
     import jax, jax.numpy as jnp, numpy as np
     jax.config.update("jax_enable_x64", True)
@@ -367,29 +368,33 @@ SHARD_SCRIPT = textwrap.dedent("""
     assert len(jax.devices()) == 2, jax.devices()
     from test_rollout import Problem
     from vsph_jax import rollout
-    import test_rollout
-    test_rollout.N_STEPS = 10
     prob = Problem("wcsph")
     loss = lambda nu: prob.loss_fn(dict(prob.values, viscosity=nu))
     fn = jax.jit(rollout.ensemble(jax.value_and_grad(loss)))
-    nus = jnp.asarray([5e-4, 1e-3, 2e-3, 4e-3])
-    sharded = rollout.shard(nus)
+    sharded = rollout.shard(jnp.asarray(json.loads(os.environ["NUS"])))
     assert len(sharded.sharding.device_set) == 2
     value, grad = fn(sharded)
     assert len(value.sharding.device_set) == 2, value.sharding
-    ref_value, ref_grad = fn(nus)
-    np.testing.assert_allclose(value, ref_value, rtol=1e-12)
-    np.testing.assert_allclose(grad, ref_grad, rtol=1e-10)
     print("sharded over", sorted(d.id for d in value.sharding.device_set), "ok")
+    print("RESULT", json.dumps([np.asarray(value).tolist(), np.asarray(grad).tolist()]))
 """)
 
 
-def test_ensemble_sharded_over_two_host_devices():
+def test_ensemble_sharded_over_two_host_devices(problems):
+    """The ensemble's batch sharded over two host devices (a subprocess with two): each member's loss and
+    gradient equal those of the shared problem's compiled loss and gradient, one member at a time."""
+    prob = get_problem(problems, "wcsph")
+    nus = [5e-4, 1e-3, 2e-3, 4e-3]
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", ROOT=str(ROOT),
-               JAX_PLATFORMS="cpu")
+               JAX_PLATFORMS="cpu", NUS=json.dumps(nus))
     out = subprocess.run([sys.executable, "-c", SHARD_SCRIPT], env=env, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stdout + out.stderr
     assert "sharded over [0, 1] ok" in out.stdout
+    values, grads = json.loads(out.stdout.split("RESULT", 1)[1])
+    for k, nu in enumerate(nus):
+        member = dict(prob.values, viscosity=jnp.asarray(nu))
+        np.testing.assert_allclose(values[k], float(prob.loss(member)), rtol=1e-12)
+        np.testing.assert_allclose(grads[k], float(prob.grad(member)["viscosity"]), rtol=1e-10)
 
 
 @pytest.mark.parametrize("name", ["rollout_gradient_map", "identify_viscosity",
