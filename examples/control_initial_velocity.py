@@ -97,7 +97,7 @@ def main(argv=None) -> int:
     record = {"problem": "initial velocity sending the centroid to a target", "method": args.method,
               "small": args.small, "particles": setup.n_fluid, "steps": n_steps, "target_x": args.target,
               "control": np.asarray(result.theta).tolist(), "miss_m": miss, "tolerance": args.tolerance, "ok": ok,
-              "wall_time_s": result.wall_time_s, "rollout_gradients": result.evaluations,
+              "wall_time_s": result.wall_time_s, "rollout_gradients": result.evaluations, "stopped": result.stopped,
               "history": [{"iteration": h["iteration"], "loss": h["loss"], "control": h["theta"]} for h in result.history]}
     (args.out / "control_initial_velocity.json").write_text(json.dumps(record, indent=1))
 

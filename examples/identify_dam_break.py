@@ -98,7 +98,7 @@ def main(argv=None) -> int:
     record = {"problem": "gravity from dam-break soft front positions", "method": args.method, "small": args.small,
               "particles": setup.n_fluid, "steps": n_steps, "dt": float(dt), "true": args.true, "guess": args.guess,
               "noise_m": args.noise, "recovered": found, "relative_error": error, "tolerance": args.tolerance,
-              "ok": ok, "wall_time_s": result.wall_time_s, "rollout_gradients": result.evaluations,
+              "ok": ok, "wall_time_s": result.wall_time_s, "rollout_gradients": result.evaluations, "stopped": result.stopped,
               "history": [{"iteration": h["iteration"], "loss": h["loss"], "gravity": math.exp(h["theta"])}
                           for h in result.history]}
     (args.out / "identify_dam_break.json").write_text(json.dumps(record, indent=1))

@@ -113,7 +113,7 @@ def main(argv=None) -> int:
               "particles": setup.n_fluid, "steps": n_steps, "dt": float(dt), "true": args.true, "guess": args.guess,
               "noise": args.noise, "seed": args.seed, "recovered": found, "relative_error": error,
               "tolerance": args.tolerance, "ok": ok, "wall_time_s": result.wall_time_s,
-              "rollout_gradients": result.evaluations,
+              "rollout_gradients": result.evaluations, "stopped": result.stopped,
               "history": [{"iteration": h["iteration"], "loss": h["loss"], "viscosity": math.exp(h["theta"])}
                           for h in result.history]}
     (args.out / "identify_viscosity.json").write_text(json.dumps(record, indent=1))

@@ -88,3 +88,23 @@ def test_fit_line_search_skips_non_finite_trials():
 def test_fit_raises_when_the_trials_never_fit_the_list():
     with pytest.raises(RolloutError, match="trials overflowed the neighbour list at iteration .* after 4 reallocations; pass a larger extra_capacity"):
         run_fit(make_rollout(lambda k: 0.1, []))
+
+
+def test_fit_stops_when_the_line_search_finds_no_decrease():
+    """A loss with a noise floor (the value of (x - 3)^2 + (x - 3)^4 / 4 plus 1e-2 (1.5 + sin(1e7 x)), the gradient of the smooth
+    part only, as a loose CG tolerance makes a projection loss): near the optimum no step lowers it for
+    sure, the line search says so and the fit stops there, rather than spend 20 trials an iteration."""
+    executions = []
+
+    def rollout_fn(state, nbrs, system, dt):
+        x = state.position[0, 0]
+        jax.debug.callback(lambda: executions.append(1))
+        value = (x - 3.0) ** 2 + 0.25 * (x - 3.0) ** 4 + 1e-2 * jax.lax.stop_gradient(1.5 + jnp.sin(1e7 * x))
+        return Traj(state=state, value=value, overflow=jnp.zeros((), bool), nonfinite=~jnp.isfinite(value),
+                    solver_failed=jnp.zeros((), bool))
+
+    result = run_fit(rollout_fn)
+    assert result.stopped == "line_search", (result.stopped, result.history)
+    assert abs(float(result.theta) - 3.0) < 0.2, result.history
+    assert len(result.history) < 30 and len(executions) == result.evaluations
+    assert run_fit(make_rollout(lambda k: jnp.inf, [])).stopped in ("tol_loss", "converged")

@@ -252,13 +252,16 @@ def soft_front(position, mask, sharpness, axis=0):
 @dataclass
 class FitResult:
     """What :func:`fit` returns; ``evaluations`` counts the rollouts differentiated (the loop's and the
-    line search's trials)."""
+    line search's trials); ``stopped`` says why the loop ended: ``"iterations"``, ``"tol_loss"``,
+    ``"converged"`` (an update no longer moved theta) or ``"line_search"`` (its accepted point did
+    not lower the loss: theta is the last point evaluated)."""
 
     theta: object
     history: list = field(default_factory=list)
     nbrs: object = None
     wall_time_s: float = 0.0
     evaluations: int = 0
+    stopped: str = "iterations"
 
 
 def fit(rollout_fn: Callable, apply_fn: Callable, loss_fn: Callable, theta, state: State, system: System, dt,
@@ -292,8 +295,11 @@ def fit(rollout_fn: Callable, apply_fn: Callable, loss_fn: Callable, theta, stat
     also gives the list more room for the iterations after it (at most
     ``rollout.MAX_REALLOCATIONS`` times in a fit; then :class:`~vsph_jax.rollout.RolloutError`
     asks for a larger ``extra_capacity``). A stored value that is not finite (no trial was) is
-    evaluated anew. As with ``optax.value_and_grad_from_state``, the line search must be the
-    optimiser's last transformation (its accepted point is then ``theta + updates``).
+    evaluated anew. The loop stops, keeping theta, where the line search's accepted point does not
+    lower the loss (a loss noisier than its slope, e.g. a loose CG tolerance near the optimum, where
+    the zoom would go on spending up to 20 trials an iteration). As with
+    ``optax.value_and_grad_from_state``, the line search must be the optimiser's last
+    transformation (its accepted point is then ``theta + updates``).
 
     Returns:
         :class:`FitResult` with the final ``theta``, a history of ``{"iteration", "loss",
@@ -355,6 +361,7 @@ def fit(rollout_fn: Callable, apply_fn: Callable, loss_fn: Callable, theta, stat
                                        optimizer.init(theta))
     history = []
     evaluations = grown = 0
+    stopped = "iterations"
     reuse = None  # (loss, grad) at theta from the line search
     for it in range(iterations + 1):
         if reuse is not None:
@@ -379,6 +386,7 @@ def fit(rollout_fn: Callable, apply_fn: Callable, loss_fn: Callable, theta, stat
         if callback is not None:
             callback(it, loss, theta)
         if it == iterations or (tol_loss is not None and loss < tol_loss):
+            stopped = "iterations" if it == iterations else "tol_loss"
             break
         n_trials = len(trials)
         updates, new_state = update(grad, opt_state, theta, jnp.asarray(loss, dtype=dtype), nbrs)
@@ -397,10 +405,14 @@ def fit(rollout_fn: Callable, apply_fn: Callable, loss_fn: Callable, theta, stat
         reuse = stored(new_state)
         if reuse is not None and not finite(*reuse):
             reuse = None  # no finite trial (non-finite rollouts, a missed solver tolerance): evaluate anew
+        if not overflowed and reuse is not None and float(reuse[0]) >= loss:
+            stopped = "line_search"  # its accepted point does not lower the loss (its noise floor): theta kept
+            break
         opt_state = new_state
         theta = jax.tree_util.tree_map(lambda a, u: a + u, theta, updates)
         leaves = zip(jax.tree_util.tree_leaves(theta), jax.tree_util.tree_leaves(updates))
         if not overflowed and all(bool(jnp.all(jnp.abs(u) <= 1e-10 * (1.0 + jnp.abs(a)))) for a, u in leaves):
-            break  # converged: the optimiser no longer moves (and not because its trials overflowed)
+            stopped = "converged"  # the optimiser no longer moves (and not because its trials overflowed)
+            break
     return FitResult(theta=theta, history=history, nbrs=nbrs, wall_time_s=_time.perf_counter() - t0,
-                     evaluations=evaluations)
+                     evaluations=evaluations, stopped=stopped)
