@@ -11,9 +11,9 @@ os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
 # One persistent compilation cache for the whole test run, in a fresh temporary folder: the process that
 # starts pytest makes it and removes it at the end; xdist's workers, the CLI's and notebooks' subprocesses
 # inherit it through the environment. Most of the suite's time is XLA compiling (measured 2026-12-17: 1,402
-# of 2,345 s of test time in backend compiles, 421 s more in tracing and lowering), and tests that build
-# the same program (a CLI run and a scene test of the same preset, the two workers) then compile it once.
-# It starts empty every run: nothing from an earlier run or from the user's cache is read.
+# of 2,345 s of test time in backend compiles, 421 s more in tracing and lowering); a program that two tests
+# build alike is then compiled once (the same day: 40 hits in the two workers, 26 s of compiling saved; the
+# subprocesses' hits not counted). It starts empty every run: nothing from an earlier run or the user's cache.
 _OWN_CACHE = "VSPH_TEST_XLA_CACHE" not in os.environ
 if _OWN_CACHE:
     os.environ["VSPH_TEST_XLA_CACHE"] = tempfile.mkdtemp(prefix="vsph_jax_test_xla_")
