@@ -355,10 +355,14 @@ def fit(rollout_fn: Callable, apply_fn: Callable, loss_fn: Callable, theta, stat
         return np.isfinite(float(loss)) and all(bool(jnp.all(jnp.isfinite(g))) for g in jax.tree_util.tree_leaves(grad))
 
     t0 = _time.perf_counter()
+    # strong types throughout: a weakly typed theta (jnp.log(jnp.asarray(6.0))) or optax's weakly typed
+    # init scalars give the compiled update other input types than its own outputs, and it was compiled
+    # again at the next iterations (measured: three compiles of 7.7-8.2 s in the small gravity fit)
+    strong = lambda tree: jax.tree_util.tree_map(  # noqa: E731
+        lambda a: jnp.array(a, dtype=a.dtype) if isinstance(a, jax.Array) else a, tree)
+    theta = jax.tree_util.tree_map(lambda a: jnp.array(a, dtype=jnp.asarray(a).dtype), theta)
     nbrs = allocate(theta, extra_capacity)
-    # strong types (optax's init leaves weakly typed scalars, and the update's output would then retrace it)
-    opt_state = jax.tree_util.tree_map(lambda a: jnp.array(a, dtype=a.dtype) if isinstance(a, jax.Array) else a,
-                                       optimizer.init(theta))
+    opt_state = strong(optimizer.init(theta))
     history = []
     evaluations = grown = 0
     stopped = "iterations"
