@@ -264,6 +264,11 @@ class FitResult:
     stopped: str = "iterations"
 
 
+def _strongly_typed(tree):
+    """The tree with every array leaf strongly typed (same dtype); other leaves as they are."""
+    return jax.tree_util.tree_map(lambda a: jnp.array(a, dtype=a.dtype) if isinstance(a, jax.Array) else a, tree)
+
+
 def fit(rollout_fn: Callable, apply_fn: Callable, loss_fn: Callable, theta, state: State, system: System, dt,
         search: NeighborSearch, optimizer, iterations: int, callback: Callable | None = None,
         extra_capacity: int = 0, check_solver: bool = False, tol_loss: float | None = None) -> FitResult:
@@ -358,11 +363,9 @@ def fit(rollout_fn: Callable, apply_fn: Callable, loss_fn: Callable, theta, stat
     # strong types throughout: a weakly typed theta (jnp.log(jnp.asarray(6.0))) or optax's weakly typed
     # init scalars give the compiled update other input types than its own outputs, and it was compiled
     # again at the next iterations (measured: three compiles of 7.7-8.2 s in the small gravity fit)
-    strong = lambda tree: jax.tree_util.tree_map(  # noqa: E731
-        lambda a: jnp.array(a, dtype=a.dtype) if isinstance(a, jax.Array) else a, tree)
-    theta = jax.tree_util.tree_map(lambda a: jnp.array(a, dtype=jnp.asarray(a).dtype), theta)
+    theta = _strongly_typed(jax.tree_util.tree_map(jnp.asarray, theta))
     nbrs = allocate(theta, extra_capacity)
-    opt_state = strong(optimizer.init(theta))
+    opt_state = _strongly_typed(optimizer.init(theta))
     history = []
     evaluations = grown = 0
     stopped = "iterations"
