@@ -2,10 +2,12 @@
 
 The velocity-level constraint (eqs. 36-41) makes the density *rate* of the central velocity
 vanish; the O(dt^2) density change it leaves each step is never corrected, so the fluid volume
-(sum of m/rho over fluid particles) drifts. The position-level form solves eq. (20),
-J^{n+1} + J^n = 2, by Newton iterations whose linear step is the same CG solve.
+(sum of m/rho over fluid particles) drifts. The position-level form sets J^{n+1} = J(x_{n+1}) by Newton
+iterations whose linear step is the same CG solve: eq. (20) as printed, J^{n+1} + J^n = 2
+(``position_target="average"``), and the default J^{n+1} = max(J^n, 1) (``"compression"``: compressed
+particles back to rho0, the others keep their J; see ``vsph_jax.projection``).
 
-This script runs one scene with both forms and the same dt, records the fluid volume and the
+This script runs each scene with the three forms and the same dt, records the fluid volume and the
 largest compression per chunk, and writes ``examples/results/constraint_drift.json`` and
 ``.png``. Default: the hydrostatic tank (a tank at rest: any drift is the scheme's) and the dam
 break, at coarse resolution; ``--small`` shortens both (for the test suite).
@@ -21,7 +23,14 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 
 
-def run(scene_name, dx, t_end, constraint, dtype):
+# all with bilateral walls (the position level has no unilateral contact) and otherwise the scene's options
+FORMS = (("velocity", {"constraint": "velocity", "wall_contact": "bilateral"}),
+         ("position, eq. 20", {"constraint": "position", "position_target": "average", "wall_contact": "bilateral"}),
+         ("position, compression", {"constraint": "position", "position_target": "compression",
+                                    "wall_contact": "bilateral"}))
+
+
+def run(scene_name, dx, t_end, form, dtype):
     import jax.numpy as jnp
 
     from vsph_jax import scenes
@@ -40,17 +49,17 @@ def run(scene_name, dx, t_end, constraint, dtype):
     t0 = time.perf_counter()
     failure = None
     try:
-        simulate(setup, method="isph", max_chunk=20, projection_options={"constraint": constraint},
-                 on_chunk=on_chunk)
+        simulate(setup, method="isph", max_chunk=20, projection_options=dict(FORMS)[form], on_chunk=on_chunk)
     except SimulationError as err:  # a failing form is a result: record how and when
         failure = {"reason": err.reason, "step": err.step, "time": err.time, "particle": err.particle}
     wall = time.perf_counter() - t0
     v0 = history[0]["volume_initial"] if history else None
-    return {"scene": scene_name, "constraint": constraint, "dx": dx, "particles": setup.n_fluid,
+    return {"scene": scene_name, "form": form, "constraint": dict(FORMS)[form]["constraint"], "dx": dx, "particles": setup.n_fluid,
             "wall_time_s": wall, "failure": failure,
             "time": [h["time"] for h in history],
             "volume_drift": [h["volume_last"] / v0 - 1.0 for h in history],
-            "max_compression": [h["max_compression"] for h in history]}
+            "max_compression": [h["max_compression"] for h in history],
+            "max_speed": [h["max_speed"] for h in history]}
 
 
 def main(argv=None):
@@ -67,15 +76,15 @@ def main(argv=None):
                                                                   0.1 if args.small else 0.6)]
     runs = []
     for scene, dx, t_end in cases:
-        for constraint in ("velocity", "position"):
-            r = run(scene, dx, t_end, constraint, args.dtype)
+        for form, _ in FORMS:
+            r = run(scene, dx, t_end, form, args.dtype)
             runs.append(r)
             if r["time"]:
-                print(f"{scene} dx={dx} {constraint}: volume drift at t={r['time'][-1]:.2f} s "
+                print(f"{scene} dx={dx} {form}: volume drift at t={r['time'][-1]:.2f} s "
                       f"{r['volume_drift'][-1]:+.2e}, max compression {max(r['max_compression']):.2e}, "
-                      f"{r['wall_time_s']:.1f} s", flush=True)
+                      f"max speed {max(r['max_speed']):.3g} m/s, {r['wall_time_s']:.1f} s", flush=True)
             if r["failure"]:
-                print(f"{scene} dx={dx} {constraint}: FAILED {r['failure']}", flush=True)
+                print(f"{scene} dx={dx} {form}: FAILED {r['failure']}", flush=True)
     args.out.mkdir(parents=True, exist_ok=True)
     stem = args.out / "constraint_drift"
     Path(f"{stem}.json").write_text(json.dumps({"dtype": args.dtype, "runs": runs}, indent=1))
@@ -84,13 +93,16 @@ def main(argv=None):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(cases), figsize=(5 * len(cases), 3.8))
-    for ax, (scene, _, _) in zip(axes, cases):
+    fig, axes = plt.subplots(2, len(cases), figsize=(5 * len(cases), 6.5), squeeze=False)
+    for col, (scene, _, _) in enumerate(cases):
         for r in runs:
-            if r["scene"] == scene:
-                ax.plot(r["time"], [100 * d for d in r["volume_drift"]], label=f"{r['constraint']} ({r['particles']})")
-        ax.set(xlabel="t (s)", ylabel="fluid volume drift (%)", title=scene)
-        ax.legend(fontsize=8)
+            if r["scene"] == scene and r["time"]:
+                end = " (failed)" if r["failure"] else ""
+                axes[0, col].plot(r["time"], [100 * d for d in r["volume_drift"]], label=f"{r['form']}{end}")
+                axes[1, col].plot(r["time"], [100 * c for c in r["max_compression"]], label=f"{r['form']}{end}")
+        axes[0, col].set(ylabel="fluid volume drift (%)", title=scene)
+        axes[1, col].set(xlabel="t (s)", ylabel="max compression per chunk (%)")
+        axes[0, col].legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(f"{stem}.png", dpi=120)
     print(f"wrote {stem}.json and .png")

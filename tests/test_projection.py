@@ -178,7 +178,8 @@ def test_hydrostatic_tank_projection(constraint):
     setup = scenes.build(scene, dtype=jnp.float64, method="isph")
     frames = []
     result = driver.simulate(setup, method="isph", t_end=2.0, frame_interval=0.5, on_frame=lambda i, f: frames.append(f),
-                             projection_options={"constraint": constraint})
+                             projection_options={"constraint": constraint} | (
+                                 {"wall_contact": "bilateral"} if constraint == "position" else {}))
     g, H, rho0 = 9.81, 1.0, 1000.0
     last = frames[-1]
     fluid = last["kind"] == FLUID
@@ -191,6 +192,34 @@ def test_hydrostatic_tank_projection(constraint):
     vol = result.summary["diagnostics"]
     assert abs(vol["volume_final"] - vol["volume_initial"]) < 0.005 * vol["volume_initial"]
     assert y.min() > 0.0
+
+
+def test_position_level_holds_a_tank_at_rest(target="compression"):
+    """The position-level form (its default target J^{n+1} = max(J^n, 1)) on the hydrostatic tank, H/dx = 10,
+    float64, bilateral walls, to t = 1 s: no fault, no compression, speed below 1e-2 sqrt(gH), fluid volume drift
+    under 0.5 %, bottom pressure within 3 % of rho g H (measured 0.9-2.4 % at t = 0.5-2 s, against 0.3-0.8 % for
+    the velocity level on the same tank: the position level's pressure is noisier, its three Newton iterations
+    stop short of convergence). Eq. (20) as printed (target "average") fails here (a particle leaves the domain
+    at step 15): with target="average" this test fails."""
+    scene = dataclasses.replace(scenes.preset("hydrostatic"), dx=0.1)
+    setup = scenes.build(scene, dtype=jnp.float64, method="isph")
+    frames, history = [], []
+    result = driver.simulate(setup, method="isph", t_end=1.0, frame_interval=0.5, on_frame=lambda i, f: frames.append(f),
+                             on_chunk=history.append,
+                             projection_options={"constraint": "position", "position_target": target,
+                                                 "wall_contact": "bilateral"})
+    g, H, rho0 = 9.81, 1.0, 1000.0
+    last = frames[-1]
+    assert float(last["time"]) > 1.0 - 1e-9
+    fluid = last["kind"] == FLUID
+    y, p = last["position"][fluid, 1], last["pressure"][fluid]
+    bottom = y < 1.5 * scene.dx
+    p_bottom = np.mean(p[bottom] + rho0 * g * y[bottom])  # extrapolated to y = 0
+    assert abs(p_bottom - rho0 * g * H) < 0.03 * rho0 * g * H, p_bottom
+    assert max(h["max_speed"] for h in history) < 1e-2 * np.sqrt(g * H)
+    assert max(h["max_compression"] for h in history) < 1e-3
+    vol = result.summary["diagnostics"]
+    assert abs(vol["volume_final"] - vol["volume_initial"]) < 0.005 * vol["volume_initial"]
 
 
 def test_dam_break_stable_at_ten_times_explicit_dt():

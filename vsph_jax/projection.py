@@ -69,16 +69,32 @@ Boundary conditions (all from the same Lagrangian):
       in the Krylov space of the right-hand side; the free constant is then fixed by removing
       the volume-weighted mean of :math:`P^{n+1/2}` (a uniform pressure exerts no net force).
 
-Beyond the paper, ``constraint="position"`` enforces eq. (20) itself,
-:math:`J^{n+1}_a + J^n_a = 2`, by Newton iterations whose linear step is the same CG solve
-(the operator at :math:`x_n` approximates the Jacobian :math:`\partial J^{n+1}/\partial\Delta P =
-\tfrac{\rho_0 \Delta t}{m} A`); it is meant to stop the density drift that the velocity-level form lets
-accumulate. Measured (``examples/constraint_drift.py``): it does not converge here. On the
-hydrostatic tank at H/dx = 10 its residual |J^{n+1} + J^n - 2| grows from 3e-4 to 0.4 within eight
-steps with 1, 3 or 6 Newton iterations (the stabilised Jacobian cannot act on the checkerboard
-part of the residual, and the exact per-particle constraint locks the lattice); the velocity level
-is the working form. The same happened with SHAKE (the multiplier acting fully in the step and
-J(x^{n+1}) = 1) on the Taylor-Green vortex; experiments on branch ``issue3-experiments``.
+Beyond the paper, ``constraint="position"`` enforces a condition on :math:`J^{n+1}_a = J_a(x_{n+1})`
+itself by Newton iterations whose linear step is the same CG solve (the operator at :math:`x_n`
+approximates the Jacobian :math:`\partial J^{n+1}/\partial\Delta P = \tfrac{\rho_0 \Delta t}{m} A`); it is
+meant to stop the density drift that the velocity-level form lets accumulate. Two targets
+(``position_target`` of :func:`fractional_step`):
+
+* ``"average"``: eq. (20) as printed, :math:`J^{n+1}_a + J^n_a = 2`. It does not converge here. On
+  the hydrostatic tank at H/dx = 10 its residual |J^{n+1} + J^n - 2| grows from 3e-4 to 0.4 within
+  eight steps with 1, 3 or 6 Newton iterations, and the run stops at step 15 (a particle leaves the
+  domain; 2026-12-17, bilateral walls); in the dam break at step 9 (22 % compression). Why: the condition fixes only the two steps'
+  average, so :math:`J^{n+1} = 2 - J^n` mirrors every departure from 1 into the next step. The rows
+  just below a free surface keep their constraint (their density, 0.95-1 :math:`\rho_0`, is above the
+  free-surface threshold) although their support is deficient, not expanded: J = 1.03 there is asked
+  to become 0.97 in the next step and 1.03 again after, a period-2 forcing of the lattice (the central
+  constraint's alternating mode, at the position level). The same happened with SHAKE (the multiplier
+  acting fully in the step and J(x^{n+1}) = 1) on the Taylor-Green vortex; experiments on branch
+  ``issue3-experiments``.
+* ``"compression"`` (the default): :math:`J^{n+1}_a = \max(J^n_a, 1)`. A compressed particle
+  (:math:`\rho_a > \rho_0`) is brought back to :math:`\rho_0` within the step (Shao & Lo's density-invariant
+  target, at the position level and solved to the Newton iterations' accuracy rather than linearised);
+  any other keeps its J, so a deficient-support row is not pulled down (an end-of-step target
+  :math:`J^{n+1} = 1` everywhere, tried on 2026-12-16, set the tank in motion at 0.24-1.7 m/s for that
+  reason). To first order in :math:`\Delta t` the condition is the velocity level's
+  :math:`G\mathbf{v}^{n+1/2} = 0` (theta = 0); what it adds is the :math:`O(\Delta t^2)` density change of
+  the step, removed where it compresses. Measured (float64, bilateral walls,
+  ``examples/constraint_drift.py``): README, Validation.
 
 References:
     Kulasegaram & Bonet, sections 4-5, eqs. (16)-(20), (23)-(42); Cummins & Rudman (1999) and
@@ -396,16 +412,19 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
                     newton_iterations: int = 3, free_surface_threshold: float = 0.95, theta: float = 1.0,
                     stabilization: float = STABILIZATION, wall_contact: str = "bilateral", density_feedback: float = 0.0,
                     incremental: bool = True, feedback_compression_only: bool = False,
-                    compact_pairs: bool = True):
+                    compact_pairs: bool = True, position_target: str = "compression"):
     r"""Build the projection step.
 
     Args:
         neighbor: neighbour-list factory.
         solver: the pressure solve (default :func:`default_solver`: Jacobi CG at relative
             tolerance 1e-6 in float64, 1e-3 in float32); a test swaps in :class:`DenseSolve`.
-        constraint: ``"velocity"`` (eqs. 36-41, the paper) or ``"position"`` (eq. 20 by
-            Newton iterations).
+        constraint: ``"velocity"`` (eqs. 36-41, the paper) or ``"position"`` (a condition on
+            :math:`J(x_{n+1})` by Newton iterations: ``position_target``; bilateral walls only).
         newton_iterations: for ``"position"``.
+        position_target: for ``"position"``: ``"compression"`` (:math:`J^{n+1} = \max(J^n, 1)`) or
+            ``"average"`` (eq. 20 as printed, :math:`J^{n+1} + J^n = 2`; it does not converge here): see the
+            module docstring.
         free_surface_threshold: rho / rho0 below which a particle is free surface; 0 for a flow
             without one (a periodic box), where a rarefied particle must keep its constraint.
         theta: weight of :math:`v^{n-1/2}` in the velocity-level constraint
@@ -462,7 +481,8 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
 
     ``theta < 1`` damps it by a factor :math:`-\theta` per step; ``theta = 0`` is the standard
     projection :math:`G_n v^{n+1/2} = 0`, first order in the constraint's timing. The
-    position-level form (eq. 20) does not need it when it starts from :math:`J^0 = 1`.
+    position level's default target (:math:`J^{n+1} = \max(J^n, 1)`, module docstring) has no such mode;
+    eq. (20) as printed has it at the position level.
 
     The incremental recursion's own neutral mode. Whatever theta, the pressure that acts in step n
     is :math:`\bar P^n = P^{n-1/2} + \tfrac12\Delta P`, so :math:`P^{n+1/2} = 2\bar P^n - P^{n-1/2}`:
@@ -510,6 +530,8 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
         raise ValueError(f"constraint={constraint!r}; allowed: 'velocity', 'position'")
     if wall_contact not in ("bilateral", "unilateral"):
         raise ValueError(f"wall_contact={wall_contact!r}; allowed: 'bilateral', 'unilateral'")
+    if position_target not in ("compression", "average"):
+        raise ValueError(f"position_target={position_target!r}; allowed: 'compression', 'average'")
     if wall_contact == "unilateral" and constraint != "velocity":
         raise ValueError("wall_contact='unilateral' needs constraint='velocity'")
     if not density_feedback >= 0.0:
@@ -664,7 +686,11 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
                 v_new = jnp.where(fluid, v_tilde + 0.5 * dt * ps.pressure_acceleration(ps.expand(dp)), v)
                 x_new = system.space.shift(x, dt * jnp.where(fluid, v_new, 0.0))  # walls stay put (a lid is a belt)
                 j_new = rho0 / constraint_density(x_new, system, pairs_reach, x_new)
-                resid = ps.restrict(to_rate * (j_new + j_n - 2.0)) + ps.compliance * (ps.expand(p_old) + dp)
+                if position_target == "average":  # eq. (20)
+                    gap = j_new + j_n - 2.0
+                else:  # compressed particles back to rho0, the others keep their J (module docstring)
+                    gap = j_new - jnp.maximum(j_n, 1.0)
+                resid = ps.restrict(to_rate * gap) + ps.compliance * (ps.expand(p_old) + dp)
                 delta, info = solve(-resid)
                 dp = dp + delta
         dp = ps.expand(dp)
