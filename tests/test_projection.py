@@ -167,8 +167,9 @@ def test_step_solves_euler_lagrange_of_eq23():
 
 @pytest.mark.parametrize("constraint", [
     "velocity",
-    # the position-level form ran for > 300 s and grew to 15 GB in this test (with the stabilisation);
-    # it is kept runnable with -m slow until that is understood (see the issue note)
+    # the position level (its default target J^{n+1} = max(J^n, 1)): passed in 95 s on 2026-12-17, too long for
+    # the suite, which runs test_position_level_holds_a_tank_at_rest at H/dx = 10 instead (eq. 20 as printed
+    # ran for > 300 s and grew to 15 GB here)
     pytest.param("position", marks=pytest.mark.slow),
 ])
 def test_hydrostatic_tank_projection(constraint):
