@@ -304,7 +304,10 @@ def fit(rollout_fn: Callable, apply_fn: Callable, loss_fn: Callable, theta, stat
     lower the loss (a loss noisier than its slope, e.g. a loose CG tolerance near the optimum, where
     the zoom would go on spending up to 20 trials an iteration). As with
     ``optax.value_and_grad_from_state``, the line search must be the optimiser's last
-    transformation (its accepted point is then ``theta + updates``).
+    transformation (its accepted point is then ``theta + updates``). The line search's loss is a host
+    callback (``jax.pure_callback``, its gradient handed over by a ``custom_vjp``) into the loop's own
+    compiled loss and gradient: the rollout and its gradient compile once in a fit, and the compiled
+    update holds only the optimiser.
 
     Returns:
         :class:`FitResult` with the final ``theta``, a history of ``{"iteration", "loss",
@@ -320,29 +323,48 @@ def fit(rollout_fn: Callable, apply_fn: Callable, loss_fn: Callable, theta, stat
         traj = rollout_fn(s, nbrs, sy, dt)
         return loss_fn(traj, th), traj
 
-    def guarded(th, nbrs):
-        """The line search's loss: inf where the rollout is not to be trusted (it then rejects the trial).
-        Each trial reports to the host whether it overflowed the list (``trials``)."""
-        loss, traj = objective(th, nbrs)
-        jax.debug.callback(lambda o: trials.append(bool(o)), traj.overflow)
-        bad = traj.overflow | traj.nonfinite
-        if check_solver:
-            bad = bad | traj.solver_failed
-        return jnp.where(bad, jnp.inf, loss)
-
     value_and_grad = jax.jit(jax.value_and_grad(objective, has_aux=True))
     import optax
 
     extra_args = isinstance(optimizer, optax.GradientTransformationExtraArgs)
     trials = []  # per line-search evaluation, as it runs: whether it overflowed the list
+    # the list the line search's rollouts use (the loop's; replaced when it grows), the loop's default device
+    current = {"device": jax.config.jax_default_device}
+
+    def trial(th):
+        """One line-search evaluation on the host, by the loop's own compiled ``value_and_grad``: the loss, inf
+        where the rollout is not to be trusted (the line search then rejects the trial), and its gradient. Each
+        trial records whether it overflowed the list (``trials``)."""
+        # a callback runs with the host CPU as its default device and gets theta committed to it: the loop's
+        # default device restored and theta as host arrays, so the rollout runs where the loop's does and hits
+        # the loop's compiled value_and_grad (both are part of jit's cache key: each compiled it a second time)
+        th = jax.tree_util.tree_map(np.asarray, th)
+        with jax.default_device(current["device"]):
+            (loss, traj), grad = value_and_grad(th, current["nbrs"])
+        trials.append(bool(traj.overflow))
+        bad = bool(traj.overflow) or bool(traj.nonfinite) or (check_solver and bool(traj.solver_failed))
+        return np.asarray(np.inf if bad else loss, current["loss_dtype"]), jax.tree_util.tree_map(np.asarray, grad)
+
+    @jax.custom_vjp
+    def guarded(th):
+        return guarded_fwd(th)[0]
+
+    def guarded_fwd(th):
+        shapes = (jax.ShapeDtypeStruct((), current["loss_dtype"]),
+                  jax.tree_util.tree_map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), th))
+        return jax.pure_callback(trial, shapes, th)
+
+    guarded.defvjp(guarded_fwd, lambda grad, ct: (jax.tree_util.tree_map(lambda g: ct * g, grad),))
 
     @jax.jit
-    def update(grad, opt_state, theta, loss, nbrs):
-        # one compiled update: an eager optax.lbfgs update would compile its line search's while loop
-        # anew at every iteration (its value_fn is a new closure each time; ~10 s each, measured)
+    def update(grad, opt_state, theta, loss):
+        # One compiled update: an eager optax.lbfgs update would compile its line search's while loop anew at
+        # every iteration (its value_fn is a new closure each time; ~10 s each, measured). Its loss function
+        # (``guarded``) is a host callback into the loop's compiled value_and_grad, so the rollout and its
+        # gradient compile once in a fit, not a second time inside the line search's while loop (the small
+        # gravity fit of the tests: see README, Tests). A custom_vjp hands the line search that gradient.
         if extra_args:  # e.g. optax.lbfgs, whose line search evaluates the loss
-            return optimizer.update(grad, opt_state, theta, value=loss, grad=grad,
-                                    value_fn=lambda th: guarded(th, nbrs))
+            return optimizer.update(grad, opt_state, theta, value=loss, grad=grad, value_fn=guarded)
         return optimizer.update(grad, opt_state, theta)
 
     def allocate(th, extra):
@@ -385,6 +407,7 @@ def fit(rollout_fn: Callable, apply_fn: Callable, loss_fn: Callable, theta, stat
                 nbrs = allocate(theta, extra_capacity + _grow(nbrs, retry + 1))
             check(traj, check_solver=check_solver)
             dtype = traj.state.position.dtype
+            current["loss_dtype"] = dtype
         loss = float(loss)
         if not finite(loss, grad):
             raise RolloutError(f"fit: non-finite loss or gradient at iteration {it} (loss {loss})")
@@ -396,7 +419,8 @@ def fit(rollout_fn: Callable, apply_fn: Callable, loss_fn: Callable, theta, stat
             stopped = "iterations" if it == iterations else "tol_loss"
             break
         n_trials = len(trials)
-        updates, new_state = update(grad, opt_state, theta, jnp.asarray(loss, dtype=dtype), nbrs)
+        current["nbrs"] = nbrs
+        updates, new_state = update(grad, opt_state, theta, jnp.asarray(loss, dtype=dtype))
         jax.block_until_ready(updates)
         evaluations += len(trials) - n_trials
         overflowed = any(trials[n_trials:])
