@@ -195,19 +195,19 @@ def test_hydrostatic_tank_projection(constraint):
     assert y.min() > 0.0
 
 
-def test_position_level_holds_a_tank_at_rest(target="compression"):
+def test_position_level_holds_a_tank_at_rest():
     """The position-level form (its default target J^{n+1} = max(J^n, 1)) on the hydrostatic tank, H/dx = 10,
     float64, bilateral walls, to t = 1 s: no fault, no compression, speed below 1e-2 sqrt(gH), fluid volume drift
     under 0.5 %, bottom pressure within 3 % of rho g H (measured 0.9-2.4 % at t = 0.5-2 s, against 0.3-0.8 % for
     the velocity level on the same tank: the position level's pressure is noisier, its three Newton iterations
     stop short of convergence). Eq. (20) as printed (target "average") fails here (a particle leaves the domain
-    at step 15): with target="average" this test fails."""
+    at step 15): with position_target="average" this test fails (checked)."""
     scene = dataclasses.replace(scenes.preset("hydrostatic"), dx=0.1)
     setup = scenes.build(scene, dtype=jnp.float64, method="isph")
     frames, history = [], []
     result = driver.simulate(setup, method="isph", t_end=1.0, frame_interval=0.5, on_frame=lambda i, f: frames.append(f),
                              on_chunk=history.append,
-                             projection_options={"constraint": "position", "position_target": target,
+                             projection_options={"constraint": "position", "position_target": "compression",
                                                  "wall_contact": "bilateral"})
     g, H, rho0 = 9.81, 1.0, 1000.0
     last = frames[-1]

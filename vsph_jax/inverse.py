@@ -362,7 +362,7 @@ def fit(rollout_fn: Callable, apply_fn: Callable, loss_fn: Callable, theta, stat
         # every iteration (its value_fn is a new closure each time; ~10 s each, measured). Its loss function
         # (``guarded``) is a host callback into the loop's compiled value_and_grad, so the rollout and its
         # gradient compile once in a fit, not a second time inside the line search's while loop (the small
-        # gravity fit of the tests: see README, Tests). A custom_vjp hands the line search that gradient.
+        # gravity fit of the tests: README, "Inverse problems"). A custom_vjp hands the line search that gradient.
         if extra_args:  # e.g. optax.lbfgs, whose line search evaluates the loss
             return optimizer.update(grad, opt_state, theta, value=loss, grad=grad, value_fn=guarded)
         return optimizer.update(grad, opt_state, theta)
