@@ -58,6 +58,10 @@ ENERGY_TOLERANCE = 0.05
 #: the explicit scheme's Taylor-Green remedy (vsph_jax.shifting): constant-D shifting and a 0.001 dx jitter
 SHIFTING = {"shifting": "0.1", "perturbation": "0.001"}
 STANDARD = {"projection": "standard"}
+# the peers' dam breaks also run the standard form at this multiple of the default dt with the driver's adaptive
+# halving (simulate(adaptive=True)): measured 2026-12-17, f = 3 reached t = 1 s on both geometries (3 retries
+# each, the fronts at t = 0.3, 0.6 s within 0.012 m of f = 1), f = 4 failed after four halvings on SPlisHSPlasH's
+ADAPTIVE_FACTOR = 3.0
 # the projection's Taylor-Green settings (README, "Taylor-Green with the projection"; validate_taylor_green_shifting_isph.json)
 STANDARD_TGV = STANDARD | {"shifting": "0.3", "perturbation": "0.05", "cfl": "0.5", "kernel": "wendland_c2",
                            "h_factor": "1.85", "pressure_stabilization": "0.2"}
@@ -96,8 +100,9 @@ def _scene(case: str, resolution, t_end: float, overrides: dict | None = None):
 
 def run_case(case: str, method: str, resolution, factor: float, t_end: float, dtype: str = "float32",
              energy_tolerance: float | None = ENERGY_TOLERANCE, overrides: dict | None = None,
-             projection_options: dict | None = None) -> dict:
-    """One run; returns its figures (failures included). ``resolution``: particles per unit length."""
+             projection_options: dict | None = None, adaptive: bool = False) -> dict:
+    """One run; returns its figures (failures included). ``resolution``: particles per unit length.
+    ``adaptive``: the driver's halving of dt on a fault (``simulate(adaptive=True)``)."""
 
     import jax.numpy as jnp
 
@@ -135,14 +140,15 @@ def run_case(case: str, method: str, resolution, factor: float, t_end: float, dt
     failure, summary = None, None
     try:
         result = simulate(setup, method=method, on_frame=on_frame, energy_tolerance=energy_tolerance,
-                          on_chunk=history.append, projection_options=projection_options)
+                          on_chunk=history.append, projection_options=projection_options, adaptive=adaptive)
         summary = result.summary
     except SimulationError as err:
         failure = {"reason": err.reason, "step": err.step, "time": err.time, "particle": err.particle}
         summary = err.summary
     wall = time.perf_counter() - t0
     out = {"case": case, "method": method, "label": method + (" + shifting" if scene.shifting > 0 else "")
-           + (" standard" if method == "isph" and scene.projection == "standard" else ""),
+           + (" standard" if method == "isph" and scene.projection == "standard" else "")
+           + (" adaptive" if adaptive else ""),
            "shifting": scene.shifting, "perturbation": scene.perturbation, "resolution": resolution, "dx": dx,
            "factor": factor,
            "dt": factor * base_dt, "dt_default": base_dt, "t_end": t_end, "particles": setup.n_fluid + setup.n_wall,
@@ -152,7 +158,8 @@ def run_case(case: str, method: str, resolution, factor: float, t_end: float, dt
         # the driver fits a whole number of steps into each frame interval, so dt can come out below
         # factor x default (and is capped at the frame interval): record the dt that ran
         out.update(steps=summary["steps"] if failure is None else failure["step"], run_time_s=summary["run_time_s"],
-                   compile_time_s=summary["compile_time_s"], dt=summary["dt"], factor_effective=summary["dt"] / base_dt)
+                   compile_time_s=summary["compile_time_s"], dt=summary["dt"], factor_effective=summary["dt"] / base_dt,
+                   adaptive_retries=summary["faults"]["adaptive_retries"])
     return out
 
 
@@ -877,13 +884,17 @@ def peers(args) -> dict:
     results = {"splishsplash": [], "pysph": [], "vsph_jax": []}
     dam, tgv = "dam_break" in args.cases, "taylor_green" in args.cases
     # vsph_jax: the projection at SPlisHSPlasH's geometry (dam_break_splishsplash), the paper's form and the
-    # standard form, default and doubled dt
-    for over in (variants("isph", "dam_break")[:1 if args.small else None] if dam else []):
-        for f in ([1.0] if args.small else [1.0, 2.0]):
-            r = run_case("dam_break_splishsplash", "isph", None, f, t_end, args.dtype, overrides=over)
-            results["vsph_jax"].append(_strip(r) | {"front": [{"time": x["time"], "front": x["front"]}
-                                                              for x in r["frames"]]})
-            _say(r)
+    # standard form, default and doubled dt; and the standard form at ADAPTIVE_FACTOR times the default dt with
+    # the driver's adaptive halving (a chunk that faults is redone at dt / 2: the far-wall impact)
+    runs = [(over, f, False) for over in (variants("isph", "dam_break")[:1 if args.small else None] if dam else [])
+            for f in ([1.0] if args.small else [1.0, 2.0])]
+    if dam and not args.small:
+        runs.append((STANDARD, ADAPTIVE_FACTOR, True))
+    for over, f, adaptive in runs:
+        r = run_case("dam_break_splishsplash", "isph", None, f, t_end, args.dtype, overrides=over, adaptive=adaptive)
+        results["vsph_jax"].append(_strip(r) | {"front": [{"time": x["time"], "front": x["front"]}
+                                                          for x in r["frames"]]})
+        _say(r)
     for method_id, max_dt in (((4, 0.005), (3, 0.001)) if dam else ()):
         r = _splishsplash(method_id, max_dt, work / f"splash_{method_id}", t_end)
         if r is None:
@@ -892,9 +903,11 @@ def peers(args) -> dict:
         results["splishsplash"].append(r)
         print({k: r[k] for k in ("method", "wall_time_s", "steps", "fluid")}, flush=True)
     if not args.small:
-        # vsph_jax at PySPH's dam_break_2d geometry and particle count (scene dam_break_pysph), both forms
-        for over in (variants("isph", "dam_break") if dam else []):
-            r = run_case("dam_break_pysph", "isph", None, 1.0, t_end, args.dtype, overrides=over)
+        # vsph_jax at PySPH's dam_break_2d geometry and particle count (scene dam_break_pysph), both forms, and the
+        # standard form at ADAPTIVE_FACTOR times the default dt with adaptive halving
+        for over, f, adaptive in ([(v, 1.0, False) for v in variants("isph", "dam_break")]
+                                  + [(STANDARD, ADAPTIVE_FACTOR, True)] if dam else []):
+            r = run_case("dam_break_pysph", "isph", None, f, t_end, args.dtype, overrides=over, adaptive=adaptive)
             results["vsph_jax"].append(_strip(r) | {"front": [{"time": x["time"], "front": x["front"]}
                                                               for x in r["frames"]],
                                                     "front_vs_martin_moyce_to_0.5s": _mm_early(r["frames"])})
