@@ -54,7 +54,8 @@ def run(scene_name, dx, t_end, form, dtype):
         failure = {"reason": err.reason, "step": err.step, "time": err.time, "particle": err.particle}
     wall = time.perf_counter() - t0
     v0 = history[0]["volume_initial"] if history else None
-    return {"scene": scene_name, "form": form, "constraint": dict(FORMS)[form]["constraint"], "dx": dx, "particles": setup.n_fluid,
+    return {"scene": scene_name, "form": form, "constraint": dict(FORMS)[form]["constraint"], "dx": dx,
+            "particles": setup.n_fluid,
             "wall_time_s": wall, "failure": failure,
             "time": [h["time"] for h in history],
             "volume_drift": [h["volume_last"] / v0 - 1.0 for h in history],
