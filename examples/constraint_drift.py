@@ -36,6 +36,7 @@ def run(scene_name, dx, t_end, form, dtype):
     from vsph_jax import scenes
     from vsph_jax.driver import simulate
 
+    options = dict(FORMS)[form]
     scene = scenes.apply_overrides(scenes.preset(scene_name), {"dx": str(dx), "t_end": str(t_end),
                                                               "frame_interval": str(t_end)})
     setup = scenes.build(scene, dtype=getattr(jnp, dtype), method="isph")
@@ -49,12 +50,12 @@ def run(scene_name, dx, t_end, form, dtype):
     t0 = time.perf_counter()
     failure = None
     try:
-        simulate(setup, method="isph", max_chunk=20, projection_options=dict(FORMS)[form], on_chunk=on_chunk)
+        simulate(setup, method="isph", max_chunk=20, projection_options=options, on_chunk=on_chunk)
     except SimulationError as err:  # a failing form is a result: record how and when
         failure = {"reason": err.reason, "step": err.step, "time": err.time, "particle": err.particle}
     wall = time.perf_counter() - t0
     v0 = history[0]["volume_initial"] if history else None
-    return {"scene": scene_name, "form": form, "constraint": dict(FORMS)[form]["constraint"], "dx": dx,
+    return {"scene": scene_name, "form": form, "constraint": options["constraint"], "dx": dx,
             "particles": setup.n_fluid,
             "wall_time_s": wall, "failure": failure,
             "time": [h["time"] for h in history],

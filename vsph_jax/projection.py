@@ -75,28 +75,24 @@ approximates the Jacobian :math:`\partial J^{n+1}/\partial\Delta P = \tfrac{\rho
 meant to stop the density drift that the velocity-level form lets accumulate. Two targets
 (``position_target`` of :func:`fractional_step`):
 
-* ``"average"``: eq. (20) as printed, :math:`J^{n+1}_a + J^n_a = 2`. It does not converge here. On
-  the hydrostatic tank at H/dx = 10 its residual |J^{n+1} + J^n - 2| grows from 3e-4 to 0.4 within
-  eight steps with 1, 3 or 6 Newton iterations, and the run stops at step 15 (a particle leaves the
-  domain; 2026-12-17, bilateral walls); in the dam break at step 9 (22 % compression). Why: the
-  condition fixes only the two steps' average, so :math:`J^{n+1} = 2 - J^n` mirrors every departure
-  from 1 into the next step. The rows just below a free surface keep their constraint (their density,
-  0.95-1 :math:`\rho_0`, is above the free-surface threshold) although their support is deficient, not
-  expanded: J = 1.03 there is asked
-  to become 0.97 in the next step and 1.03 again after, a period-2 forcing of the lattice (the central
-  constraint's alternating mode, at the position level). The same happened with SHAKE (the multiplier
-  acting fully in the step and J(x^{n+1}) = 1) on the Taylor-Green vortex; experiments on branch
-  ``issue3-experiments``.
+* ``"average"``: eq. (20) as printed, :math:`J^{n+1}_a + J^n_a = 2`. It does not converge here. On the
+  hydrostatic tank at H/dx = 10 its residual |J^{n+1} + J^n - 2| grows from 3e-4 to 0.4 within eight steps
+  with 1, 3 or 6 Newton iterations, and the run stops at step 15 (a particle leaves the domain; 2026-12-17,
+  bilateral walls); in the dam break at step 9 (22 % compression). Why: the condition fixes only the two
+  steps' average, so :math:`J^{n+1} = 2 - J^n` mirrors every departure from 1 into the next step. The rows
+  just below a free surface keep their constraint (their density, 0.95-1 :math:`\rho_0`, is above the
+  free-surface threshold) although their support is deficient, not expanded: J = 1.03 there is asked to become
+  0.97 in the next step and 1.03 again after, a period-2 forcing of the lattice (the central constraint's
+  alternating mode, at the position level). The same happened with SHAKE (the multiplier acting fully in the
+  step and J(x^{n+1}) = 1) on the Taylor-Green vortex; experiments on branch ``issue3-experiments``.
 * ``"compression"`` (the default): :math:`J^{n+1}_a = \max(J^n_a, 1)`. A compressed particle
-  (:math:`\rho_a > \rho_0`) is brought back to :math:`\rho_0` within the step (Shao & Lo's
-  density-invariant target, at the position level and solved to the Newton iterations' accuracy rather
-  than linearised);
-  any other keeps its J, so a deficient-support row is not pulled down (an end-of-step target
-  :math:`J^{n+1} = 1` everywhere, tried on 2026-12-16, set the tank in motion at 0.24-1.7 m/s for that
-  reason). To first order in :math:`\Delta t` the condition is the velocity level's
-  :math:`G\mathbf{v}^{n+1/2} = 0` (theta = 0); what it adds is the :math:`O(\Delta t^2)` density change of
-  the step, removed where it compresses. Measured (float64, bilateral walls,
-  ``examples/constraint_drift.py``): README, Validation.
+  (:math:`\rho_a > \rho_0`) is brought back to :math:`\rho_0` within the step (Shao & Lo's density-invariant
+  target, at the position level and solved to the Newton iterations' accuracy rather than linearised); any
+  other keeps its J, so a deficient-support row is not pulled down (an end-of-step target :math:`J^{n+1} = 1`
+  everywhere, tried on 2026-12-16, set the tank in motion at 0.24-1.7 m/s for that reason). To first order in
+  :math:`\Delta t` the condition is the velocity level's :math:`G\mathbf{v}^{n+1/2} = 0` (theta = 0); what it
+  adds is the :math:`O(\Delta t^2)` density change of the step, removed where it compresses. Measured
+  (float64, bilateral walls, ``examples/constraint_drift.py``): README, Validation.
 
 References:
     Kulasegaram & Bonet, sections 4-5, eqs. (16)-(20), (23)-(42); Cummins & Rudman (1999) and
