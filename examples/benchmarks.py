@@ -62,6 +62,12 @@ STANDARD = {"projection": "standard"}
 # halving (simulate(adaptive=True)): measured 2026-12-17, f = 3 reached t = 1 s on both geometries (3 retries
 # each, the fronts at t = 0.3, 0.6 s within 0.012 m of f = 1), f = 4 failed after four halvings on SPlisHSPlasH's
 ADAPTIVE_FACTOR = 3.0
+# and the standard form with the speed-adaptive step (simulate(cfl=...), vsph run --cfl: each chunk at the frame
+# interval / m, m from the chunk before's max speed) and the halving: measured 2026-12-17 on SPlisHSPlasH's geometry,
+# cfl 0.6 / 0.75 / 0.9: 382 / 313 / 283 steps, 8.8 / 6.9 / 7.6 s run, against 378 steps, 9.4 s at 3 x the default
+# dt; cfl 1.1 failed at t ~ 0.2 s after four halvings; on PySPH's geometry cfl 0.75 took 276 steps, 8.5 s
+# against 265 steps, 6.6 s at 3 x (one run each)
+CFL_ADAPTIVE = 0.75
 # the projection's Taylor-Green settings (README, "Taylor-Green with the projection"; validate_taylor_green_shifting_isph.json)
 STANDARD_TGV = STANDARD | {"shifting": "0.3", "perturbation": "0.05", "cfl": "0.5", "kernel": "wendland_c2",
                            "h_factor": "1.85", "pressure_stabilization": "0.2"}
@@ -100,9 +106,10 @@ def _scene(case: str, resolution, t_end: float, overrides: dict | None = None):
 
 def run_case(case: str, method: str, resolution, factor: float, t_end: float, dtype: str = "float32",
              energy_tolerance: float | None = ENERGY_TOLERANCE, overrides: dict | None = None,
-             projection_options: dict | None = None, adaptive: bool = False) -> dict:
+             projection_options: dict | None = None, adaptive: bool = False, cfl: float | None = None) -> dict:
     """One run; returns its figures (failures included). ``resolution``: particles per unit length.
-    ``adaptive``: the driver's halving of dt on a fault (``simulate(adaptive=True)``)."""
+    ``adaptive``: the driver's halving of dt on a fault (``simulate(adaptive=True)``); ``cfl``: the speed-adaptive
+    step (``simulate(cfl=...)``) below the frame interval, as ``vsph run --cfl`` plans it (``factor`` unused)."""
 
     import jax.numpy as jnp
 
@@ -112,7 +119,7 @@ def run_case(case: str, method: str, resolution, factor: float, t_end: float, dt
     scene = _scene(case, resolution, t_end, overrides)
     setup = scenes.build(scene, dtype=getattr(jnp, dtype), method=method)
     base_dt = setup.dt
-    setup = dataclasses.replace(setup, dt=factor * base_dt)
+    setup = dataclasses.replace(setup, dt=scene.frame_interval if cfl is not None else factor * base_dt)
     frames = []
     re_number = scene.reference_speed / scene.viscosity if scene.viscosity else None
     dx = scene.dx
@@ -140,7 +147,7 @@ def run_case(case: str, method: str, resolution, factor: float, t_end: float, dt
     failure, summary = None, None
     try:
         result = simulate(setup, method=method, on_frame=on_frame, energy_tolerance=energy_tolerance,
-                          on_chunk=history.append, projection_options=projection_options, adaptive=adaptive)
+                          on_chunk=history.append, projection_options=projection_options, adaptive=adaptive, cfl=cfl)
         summary = result.summary
     except SimulationError as err:
         failure = {"reason": err.reason, "step": err.step, "time": err.time, "particle": err.particle}
@@ -148,17 +155,20 @@ def run_case(case: str, method: str, resolution, factor: float, t_end: float, dt
     wall = time.perf_counter() - t0
     out = {"case": case, "method": method, "label": method + (" + shifting" if scene.shifting > 0 else "")
            + (" standard" if method == "isph" and scene.projection == "standard" else "")
-           + (" adaptive" if adaptive else ""),
+           + (f" cfl {cfl:g}" if cfl is not None else "") + (" adaptive" if adaptive else ""),
            "shifting": scene.shifting, "perturbation": scene.perturbation, "resolution": resolution, "dx": dx,
-           "factor": factor,
-           "dt": factor * base_dt, "dt_default": base_dt, "t_end": t_end, "particles": setup.n_fluid + setup.n_wall,
+           "factor": None if cfl is not None else factor, "cfl": cfl,
+           "dt": setup.dt, "dt_default": base_dt, "t_end": t_end, "particles": setup.n_fluid + setup.n_wall,
            "fluid": setup.n_fluid, "wall_time_s": wall, "failure": failure, "frames": frames,
            "max_compression": max((h["max_compression"] for h in history), default=None)}
     if summary is not None:
         # the driver fits a whole number of steps into each frame interval, so dt can come out below
         # factor x default (and is capped at the frame interval): record the dt that ran
-        out.update(steps=summary["steps"] if failure is None else failure["step"], run_time_s=summary["run_time_s"],
-                   compile_time_s=summary["compile_time_s"], dt=summary["dt"], factor_effective=summary["dt"] / base_dt,
+        steps = summary["steps"] if failure is None else failure["step"]
+        # with cfl the plan's dt is a ceiling: the effective factor is that of the mean step
+        mean_dt = summary["dt"] if cfl is None or not steps else (failure["time"] if failure else t_end) / steps
+        out.update(steps=steps, run_time_s=summary["run_time_s"], compile_time_s=summary["compile_time_s"],
+                   dt=summary["dt"], dt_min=summary["dt_min"], factor_effective=mean_dt / base_dt,
                    adaptive_retries=summary["faults"]["adaptive_retries"])
     return out
 
@@ -888,10 +898,12 @@ def peers(args) -> dict:
     # the driver's adaptive halving (a chunk that faults is redone at dt / 2: the far-wall impact)
     runs = [(over, f, False) for over in (variants("isph", "dam_break")[:1 if args.small else None] if dam else [])
             for f in ([1.0] if args.small else [1.0, 2.0])]
+    runs = [(over, f, False, None) for over, f, _ in runs]
     if dam and not args.small:
-        runs.append((STANDARD, ADAPTIVE_FACTOR, True))
-    for over, f, adaptive in runs:
-        r = run_case("dam_break_splishsplash", "isph", None, f, t_end, args.dtype, overrides=over, adaptive=adaptive)
+        runs += [(STANDARD, ADAPTIVE_FACTOR, True, None), (STANDARD, 1.0, True, CFL_ADAPTIVE)]
+    for over, f, adaptive, cfl in runs:
+        r = run_case("dam_break_splishsplash", "isph", None, f, t_end, args.dtype, overrides=over, adaptive=adaptive,
+                     cfl=cfl)
         results["vsph_jax"].append(_strip(r) | {"front": [{"time": x["time"], "front": x["front"]}
                                                           for x in r["frames"]]})
         _say(r)
@@ -905,9 +917,11 @@ def peers(args) -> dict:
     if not args.small:
         # vsph_jax at PySPH's dam_break_2d geometry and particle count (scene dam_break_pysph), both forms, and the
         # standard form at ADAPTIVE_FACTOR times the default dt with adaptive halving
-        for over, f, adaptive in ([(v, 1.0, False) for v in variants("isph", "dam_break")]
-                                  + [(STANDARD, ADAPTIVE_FACTOR, True)] if dam else []):
-            r = run_case("dam_break_pysph", "isph", None, f, t_end, args.dtype, overrides=over, adaptive=adaptive)
+        for over, f, adaptive, cfl in ([(v, 1.0, False, None) for v in variants("isph", "dam_break")]
+                                       + [(STANDARD, ADAPTIVE_FACTOR, True, None), (STANDARD, 1.0, True, CFL_ADAPTIVE)]
+                                       if dam else []):
+            r = run_case("dam_break_pysph", "isph", None, f, t_end, args.dtype, overrides=over, adaptive=adaptive,
+                         cfl=cfl)
             results["vsph_jax"].append(_strip(r) | {"front": [{"time": x["time"], "front": x["front"]}
                                                               for x in r["frames"]],
                                                     "front_vs_martin_moyce_to_0.5s": _mm_early(r["frames"])})
@@ -960,7 +974,7 @@ def _plot_peers(report, path):
     for r in report["results"]["vsph_jax"]:
         if r["case"] == "dam_break_splishsplash" and r.get("front"):
             ax.plot([p["time"] for p in r["front"]], [p["front"] for p in r["front"]],
-                    label=f"vsph_jax {r['label']} dt x{r['factor']:g} ({r['wall_time_s']:.0f} s"
+                    label=f"vsph_jax {r['label']} dt x{_factor(r):.3g} ({r['wall_time_s']:.0f} s"
                           + (f", fails t = {r['failure']['time']:.2f})" if r.get("failure") else ")"))
     for r in report["results"]["splishsplash"]:
         if r["front"]:
@@ -977,9 +991,15 @@ def _strip(r: dict, keep_frames: bool = True) -> dict:
     return r if keep_frames else {k: v for k, v in r.items() if k != "frames"}
 
 
+def _factor(r) -> float:
+    """The run's dt over the default: the planned factor, or with ``cfl`` that of the mean step."""
+    return r["factor"] if r.get("factor") is not None else r.get("factor_effective", math.nan)
+
+
 def _say(r, extra=""):
     status = "ok" if r["failure"] is None else f"FAILED at t = {r['failure']['time']:.3g}: {r['failure']['reason']}"
-    print(f"{r['case']} {r['label']} res {r['resolution']} f {r['factor']:g}: {r.get('steps')} steps, "
+    print(f"{r['case']} {r['label']} res {r['resolution']} f {_factor(r):.3g}: "
+          f"{r.get('steps')} steps, "
           f"{r.get('run_time_s', float('nan')):.2f} s run, {status} {extra}", flush=True)
 
 

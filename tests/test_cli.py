@@ -67,6 +67,17 @@ def test_run_projection(tmp_path):
     assert summary["diagnostics"]["solver_residual_max"] < 1e-3
 
 
+def test_run_cfl_plans_with_the_frame_interval(tmp_path):
+    """--cfl: the frame interval is the ceiling of dt, each chunk a whole fraction of it."""
+    out = tmp_path / "cfl"
+    r = _vsph("run", "hydrostatic", "--method", "isph", "--dx", "0.1", "--t-end", "0.1", "--frame-interval", "0.05",
+              "--cfl", "0.5", "--out", str(out), "--no-progress", "--no-vtk")
+    assert r.returncode == 0, r.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["cfl"] == 0.5 and abs(summary["dt"] - 0.05) < 1e-12
+    assert summary["dt_min"] < summary["dt"] and summary["steps"] == round(0.1 / summary["dt_min"])
+
+
 def test_run_with_compilation_cache(tmp_path):
     """--compilation-cache DIR: the first run fills DIR with compiled executables, a second run of the same scene
     loads them and writes the same frames."""
@@ -124,6 +135,8 @@ def test_bad_input_through_the_cli(tmp_path, capsys):
         (["dam_break", "--out", str(blocker / "run")], ["--out=", "cannot be written"]),
         (["dam_break", "--checkpoint-every", "0"], ["--checkpoint-every=0", ">= 1"]),
         (["dam_break", "--density-tolerance", "-1"], ["--density-tolerance=-1.0"]),
+        (["dam_break", "--cfl", "0"], ["--cfl=0.0", "> 0"]),
+        (["dam_break", "--cfl", "nan"], ["--cfl=nan"]),
         (["--resume", str(tmp_path / "nowhere")], ["no checkpoint at"]),
         ([], ["SCENE", "required"]),
     ]

@@ -131,6 +131,46 @@ def test_adaptive_halves_dt_and_keeps_the_chunk_plan(dam, monkeypatch):
     assert math.isclose(float(result.state.time), SMALL["t_end"], abs_tol=1e-12)
 
 
+def test_cfl_picks_each_chunks_step_from_the_speed_before(dam):
+    """cfl: each chunk runs at the planned dt / m, m the smallest integer keeping dt / m below the
+    speed-free limits and max|v| dt / m <= cfl h with the speed of the chunk before; the plan (frames,
+    t_end) stays; a checkpoint resumes it bit for bit and names cfl in its configuration."""
+    setup = dataclasses.replace(dam, dt=SMALL["frame_interval"] / 2)  # the ceiling: 2 chunks of 1 step a frame
+    cfl = 0.002  # small, so that the speed binds over the acoustic limit once the column moves
+    frames, saved = [], []
+    result = driver.simulate(setup, cfl=cfl, max_chunk=1, on_frame=lambda i, f: frames.append(float(f["time"])),
+                             checkpoint_every=2, on_checkpoint=saved.append)
+    s = result.summary
+    plan_dt, h = s["dt"], float(setup.system.model.h)
+    assert plan_dt == SMALL["frame_interval"] / 2 and s["chunk_steps"] == 1 and s["cfl"] == cfl
+    floor = math.ceil(plan_dt / min(v for k, v in setup.dt_limits.items() if v is not None and k != "advective"))
+    speed, subs = 0.0, []  # the column starts at rest
+    for entry in result.history:
+        m = max(floor, math.ceil(plan_dt * speed / (cfl * h) - 1e-9))
+        assert entry["dt"] == pytest.approx(plan_dt / m, rel=1e-12)
+        subs.append(m)
+        speed = entry["max_speed"]
+    assert subs[0] == floor and max(subs) > floor  # the speed bound the later chunks
+    assert s["steps"] == sum(subs) and s["dt_min"] == pytest.approx(plan_dt / max(subs), rel=1e-12)
+    assert frames == pytest.approx([0.0, 0.05, 0.1], abs=1e-12)
+    assert math.isclose(float(result.state.time), SMALL["t_end"], abs_tol=1e-12)
+    assert saved and saved[0].config["cfl"] == cfl
+    resumed = driver.simulate(setup, cfl=cfl, max_chunk=1, resume=saved[0])
+    np.testing.assert_array_equal(np.asarray(resumed.state.position), np.asarray(result.state.position))
+    assert resumed.summary["steps"] == s["steps"]
+    # the resumed run predicts from the checkpoint's speed, not from its state's: a faster one means smaller steps
+    counters = saved[0].progress["counters"]
+    assert counters["speed_last"] == result.history[1]["max_speed"]
+    faster = dataclasses.replace(saved[0], progress={**saved[0].progress,
+                                                     "counters": {**counters, "speed_last": 2 * counters["speed_last"]}})
+    assert driver.simulate(setup, cfl=cfl, max_chunk=1, resume=faster).history[2]["dt"] < result.history[2]["dt"]
+    with pytest.raises(ck.CheckpointError, match="cfl"):
+        driver.simulate(setup, cfl=2 * cfl, max_chunk=1, resume=saved[0])
+    for bad in (0.0, -1.0, math.nan, True):
+        with pytest.raises(ValueError, match=r"cfl=.*invalid"):
+            driver.simulate(setup, cfl=bad)
+
+
 def test_energy_growth_is_a_fault_when_asked():
     """A driven cavity gains energy from the lid: with energy_tolerance the run stops with the reason,
     the step and the energy; without it (the default) the same run completes."""

@@ -54,6 +54,10 @@ def _parser() -> argparse.ArgumentParser:
                           "closed scenes: the dam break, Taylor-Green)")
     run.add_argument("--adaptive", action="store_const", const=True, default=None,
                      help="on a fault, redo the chunk with dt halved (up to 4 times); meant for --method isph")
+    run.add_argument("--cfl", type=float, default=None, metavar="C",
+                     help="speed-adaptive dt: each chunk at the largest step dt / m (dt: --set dt, else the frame "
+                          "interval; m an integer) with max|v| dt / m <= C h, from the last chunk's speed, and within "
+                          "the viscous and body-force limits; meant for --method isph (with --adaptive)")
     run.add_argument("--compilation-cache", default=None, metavar="DIR",
                      help="JAX's persistent compilation cache: a second run of the same scene and sizes loads its "
                           "compiled steps instead of compiling them (default $VSPH_COMPILATION_CACHE, else "
@@ -134,6 +138,8 @@ def _check_options(args) -> None:
     tol = args.energy_tolerance
     if tol is not None and (math.isnan(tol) or not tol > 0):
         raise ValueError(f"--energy-tolerance={tol} is invalid; expected a number > 0")
+    if args.cfl is not None and not (math.isfinite(args.cfl) and args.cfl > 0):
+        raise ValueError(f"--cfl={args.cfl} is invalid; expected a number > 0")
     if args.scene is None and args.resume is None:
         raise ValueError("run: a SCENE (preset name or .toml file) is required unless --resume DIR is given")
 
@@ -171,9 +177,9 @@ def _run(args) -> int:
     ckpt = None
     options = {"method": args.method, "dtype": args.dtype, "neighbor_format": args.neighbor_format,
                "density_tolerance": args.density_tolerance, "adaptive": args.adaptive,
-               "energy_tolerance": args.energy_tolerance}
+               "energy_tolerance": args.energy_tolerance, "cfl": args.cfl}
     defaults = {"method": "wcsph", "dtype": "float32", "neighbor_format": None, "density_tolerance": None,
-                "adaptive": False, "energy_tolerance": None}
+                "adaptive": False, "energy_tolerance": None, "cfl": None}
     checkpoint_every = args.checkpoint_every
     if args.resume is not None:
         ckpt = load_checkpoint(args.resume)
@@ -219,6 +225,10 @@ def _run(args) -> int:
     method = options["method"]
     dtype = jnp.float64 if options["dtype"] == "float64" else jnp.float32
     setup = build(scene, dtype=dtype, method=method)
+    if options["cfl"] is not None and scene.dt is None:  # the speed picks dt / m below this ceiling
+        import dataclasses
+
+        setup = dataclasses.replace(setup, dt=min(scene.frame_interval or scene.t_end, scene.t_end))
     start = "" if ckpt is None else f", resuming from step {int(ckpt.state['step'])}, t = {float(ckpt.state['time']):.6g} s"
     print(f"vsph: {scene.name}: {setup.n_fluid} fluid + {setup.n_wall} wall particles, "
           f"method {method}, dt <= {setup.dt:.3g} s, to t = {scene.t_end} s -> {out}{start}", file=sys.stderr)
@@ -235,7 +245,7 @@ def _run(args) -> int:
         result = simulate(setup, method=method, neighbor_format=options["neighbor_format"], on_frame=on_frame,
                           progress=not args.no_progress, density_tolerance=options["density_tolerance"],
                           adaptive=options["adaptive"], checkpoint_every=checkpoint_every,
-                          energy_tolerance=options["energy_tolerance"],
+                          energy_tolerance=options["energy_tolerance"], cfl=options["cfl"],
                           on_checkpoint=on_checkpoint, resume=ckpt)
     except CheckpointError as err:
         raise ValueError(f"{err}; refusing to resume") from None

@@ -21,6 +21,15 @@ Contract:
       initial state as two chunks of half the time step, then four of a quarter, up to
       ``max_halvings`` times; every chunk starts again from the planned dt, so chunk ends,
       frames and ``t_end`` stay where the plan put them. Retries are counted in the summary.
+    * With ``cfl=C`` the time step follows the flow's speed: the planned dt is a ceiling, and each
+      chunk runs as m equal sub-chunks at dt / m (the same compiled chunk, so nothing recompiles and
+      chunk ends, frames and ``t_end`` stay where the plan put them), m the smallest integer with
+      (dt / m) max|v| <= C h, max|v| the largest fluid speed of the chunk before (of the initial
+      state for the first), and dt / m within the scene's other limits (viscous, body force; for
+      the explicit scheme the acoustic one). A fault with ``adaptive=True`` then doubles m. The
+      speed of the chunk before is a prediction: a chunk whose flow speeds up (an impact) runs at
+      a CFL number above C, which is what the adaptive halving is for. Give a large planned dt
+      (``vsph run --cfl`` plans with the frame interval).
     * The time step is adjusted down so that a whole number of equal chunks reaches
       ``t_end`` and every frame interval, so a run compiles its chunk once.
     * Every ``checkpoint_every`` chunks ``on_checkpoint`` receives a
@@ -174,13 +183,13 @@ def _frame_density(position, nbrs, system):
 
 def run_config(setup: Setup, method: str, t_end: float, frame_interval, neighbor_format: str, max_chunk: int,
                density_tolerance: float, adaptive: bool, max_halvings: int, custom_system: bool = False,
-               projection_options: dict | None = None) -> dict:
+               projection_options: dict | None = None, cfl: float | None = None) -> dict:
     """The identity of a run (JSON-compatible): what a checkpoint must match to be resumed.
 
     A run given its own ``system`` (not the setup's) is marked, since a resume rebuilds the
-    system from the setup; projection options are recorded by their ``repr``.
+    system from the setup; projection options are recorded by their ``repr``; ``cfl`` only when set.
     """
-    return {
+    config = {
         "custom_system": bool(custom_system),
         "projection_options": None if not projection_options else repr(sorted(projection_options.items())),
         "scene": scene_to_dict(setup.scene),
@@ -194,6 +203,9 @@ def run_config(setup: Setup, method: str, t_end: float, frame_interval, neighbor
         "adaptive": bool(adaptive),
         "max_halvings": int(max_halvings),
     }
+    if cfl is not None:
+        config["cfl"] = float(cfl)
+    return config
 
 
 def _state_from(data: dict) -> State:
@@ -234,6 +246,7 @@ def simulate(
     resume: Checkpoint | None = None,
     on_chunk=None,
     energy_tolerance: float | None = None,
+    cfl: float | None = None,
 ) -> RunResult:
     """Run a built scene to ``t_end``.
 
@@ -269,6 +282,10 @@ def simulate(
             E0 by more than this fraction of |E0|. Off (None) by default: a driven scene (a lid,
             a body force) gains energy legitimately; for a closed, dissipative one (the dam break,
             the Taylor-Green vortex) growth means the integration is unstable.
+        cfl: follow the flow's speed: each chunk at the planned dt divided by the smallest integer
+            that keeps (dt / m) max|v| <= cfl h (the speed of the chunk before) and the other limits
+            (see the module docstring); the planned dt (``setup.dt``) is then the largest step.
+            None (default): the planned dt throughout.
 
     Raises:
         ValueError: bad arguments (before any work).
@@ -290,6 +307,9 @@ def simulate(
     if energy_tolerance is not None and (isinstance(energy_tolerance, bool) or not isinstance(
             energy_tolerance, (int, float)) or not energy_tolerance > 0):
         raise ValueError(f"energy_tolerance={energy_tolerance!r} is invalid; expected a number > 0 (None: off)")
+    if cfl is not None and (isinstance(cfl, bool) or not isinstance(cfl, (int, float))
+                            or not (math.isfinite(cfl) and cfl > 0)):
+        raise ValueError(f"cfl={cfl!r} is invalid; expected a number > 0 (None: the planned dt throughout)")
     tolerance = DENSITY_TOLERANCE[method] if density_tolerance is None else density_tolerance
     if isinstance(tolerance, bool) or not isinstance(tolerance, (int, float)) or not tolerance > 0:
         raise ValueError(f"density_tolerance={density_tolerance!r} is invalid; expected a number > 0 (inf: off)")
@@ -305,7 +325,7 @@ def simulate(
         saved = resume.config.get("neighbor_format") if resume is not None else None
         neighbor_format = saved if saved in FORMATS else DEFAULT_FORMAT.get(method, "dense")
     config = run_config(setup, method, t_end, frame_interval, neighbor_format, max_chunk, float(tolerance), adaptive,
-                        max_halvings, custom_system, projection_options)
+                        max_halvings, custom_system, projection_options, cfl)
     if energy_tolerance is not None:
         config["energy_tolerance"] = float(energy_tolerance)
     if resume is not None:
@@ -331,7 +351,8 @@ def simulate(
 
     wall_start = _time.perf_counter()
     counters = {"reallocations": 0, "retries": 0, "steps": 0, "chunks": 0, "frame": 0, "max_speed": 0.0,
-                "max_compression": -math.inf, "energy_initial": None, "volume_initial": None, "checkpoints": 0}
+                "max_compression": -math.inf, "energy_initial": None, "volume_initial": None, "checkpoints": 0,
+                "speed_last": None, "dt_min": None}
     history = []
     resumed_from = None
     if resume is not None:
@@ -350,6 +371,21 @@ def simulate(
             raise SimulationError(f"initial pressure solve did not converge (relative residual "
                                   f"{float(info.residual):.3g})", 0, float(state.time), last_good_state=state)
     compiled = {}
+    # the speed-adaptive step (cfl): its floor from the limits that do not depend on the speed
+    skip = ("advective", "acoustic") if method == "isph" else ("advective",)
+    other_limit = min((v for k, v in setup.dt_limits.items() if v is not None and k not in skip), default=math.inf)
+    smoothing = float(system.model.h)
+
+    def sub_chunks(s) -> int:
+        """How many sub-chunks of dt / m a chunk from ``s`` runs (1 without ``cfl``): see ``cfl``."""
+        if cfl is None:
+            return 1
+        speed = counters["speed_last"]
+        if speed is None:
+            fluid = np.asarray(system.particles.fluid)
+            speed = float(np.max(np.linalg.norm(np.asarray(s.velocity)[fluid], axis=-1), initial=0.0))
+        m = max(1, math.ceil(dt / other_limit - 1e-9))
+        return max(m, math.ceil(dt * speed / (cfl * smoothing) - 1e-9)) if speed > 0 else m
 
     def summary(status: str, final_nbrs) -> dict:
         wall = _time.perf_counter() - wall_start
@@ -360,6 +396,8 @@ def simulate(
             "particles": {"fluid": setup.n_fluid, "wall": setup.n_wall, "total": setup.n_fluid + setup.n_wall},
             "steps": counters["steps"],
             "dt": dt,
+            "dt_min": counters["dt_min"] if counters["dt_min"] is not None else dt,
+            "cfl": cfl,
             "chunk_steps": chunk,
             "dt_limits": setup.dt_limits,
             "t_end": t_end,
@@ -457,10 +495,11 @@ def simulate(
         return energy if energy is not None and energy["index"] < i else fault
 
     def advance(s, nb):
-        """One planned chunk, with the adaptive retries; returns state, list, stats, halvings."""
+        """One planned chunk, with the adaptive retries; returns state, list, stats, halvings, sub-chunks."""
         level = 0
+        base = sub_chunks(s)
         while True:
-            n_sub = 2**level
+            n_sub = base * 2**level
             dt_arr = jnp.asarray(dt / n_sub, dtype)
             cur_s, cur_nb, all_stats, fault, done = s, nb, [], None, 0
             for _ in range(n_sub):
@@ -474,12 +513,12 @@ def simulate(
                 done += 1
             if fault is None:
                 stats = all_stats[0] if n_sub == 1 else jax.tree.map(lambda *a: jnp.concatenate(a), *all_stats)
-                return cur_s, cur_nb, stats, level
+                return cur_s, cur_nb, stats, level, n_sub
             if adaptive and level < max_halvings:
                 level += 1
                 counters["retries"] += 1
                 log.warning("%s at step %d, t = %.6g; redoing the chunk from step %d with dt = %.3g",
-                            fault["reason"], fault["step"], fault["time"], int(s.step), dt / 2**level)
+                            fault["reason"], fault["step"], fault["time"], int(s.step), dt / (base * 2**level))
                 continue
             if adaptive:
                 fault["reason"] += f" (after {max_halvings} halvings of dt)"
@@ -499,18 +538,22 @@ def simulate(
     total_chunks = n_frames * chunks_per_frame
     try:
         for k in range(counters["chunks"], total_chunks):
-            state, nbrs, stats, level = advance(state, nbrs)
+            state, nbrs, stats, level, n_sub = advance(state, nbrs)
             summary_chunk = reduce_stats(stats)
             if counters["energy_initial"] is None:
                 counters["energy_initial"] = float(stats.energy[0])
                 counters["volume_initial"] = float(stats.volume[0])
-            counters["steps"] += chunk * 2**level
+            counters["steps"] += chunk * n_sub
+            counters["speed_last"] = summary_chunk["max_speed"]
+            counters["dt_min"] = min(dt / n_sub, counters["dt_min"] or math.inf)
             counters["chunks"] = k + 1
             counters["max_speed"] = max(counters["max_speed"], summary_chunk["max_speed"])
             counters["max_compression"] = max(counters["max_compression"], summary_chunk["max_compression"])
             entry = {"time": float(state.time), **summary_chunk}
             if level:
                 entry["halvings"] = level
+            if cfl is not None:
+                entry["dt"] = dt / n_sub
             history.append(entry)
             if on_chunk is not None:
                 on_chunk({**entry, "volume_initial": counters["volume_initial"]})
