@@ -167,7 +167,8 @@ def test_step_solves_euler_lagrange_of_eq23():
 
 @pytest.mark.parametrize("constraint", [
     "velocity",
-    # the position level (its default target J^{n+1} = max(J^n, 1)): passed in 95 s on 2026-12-17, too long for
+    # the position level (its default target J^{n+1} = max(J^n, 1)): passed in 95 s on 2026-12-17 (about 30 s since
+    # its Newton residual carries the stabilisation), too long for
     # the suite, which runs test_position_level_holds_a_tank_at_rest at H/dx = 10 instead (eq. 20 as printed
     # ran for > 300 s and grew to 15 GB here)
     pytest.param("position", marks=pytest.mark.slow),
@@ -198,10 +199,10 @@ def test_hydrostatic_tank_projection(constraint):
 def test_position_level_holds_a_tank_at_rest():
     """The position-level form (its default target J^{n+1} = max(J^n, 1)) on the hydrostatic tank, H/dx = 10,
     float64, bilateral walls, to t = 1 s: no fault, no compression, speed below 1e-2 sqrt(gH), fluid volume drift
-    under 0.5 %, bottom pressure within 3 % of rho g H (measured 0.9-2.4 % at t = 0.5-2 s, against 0.3-0.8 % for
-    the velocity level on the same tank: the position level's pressure is noisier, its three Newton iterations
-    stop short of convergence). Eq. (20) as printed (target "average") fails here (a particle leaves the domain
-    at step 15): with position_target="average" this test fails (checked)."""
+    under 0.5 %, bottom pressure within 3 % of rho g H (measured 0.71-0.81 % at t = 0.5-2 s since the Newton
+    residual carries the stabilisation, against 0.3-0.8 % for the velocity level on the same tank; 0.9-2.4 % before,
+    when the three iterations stopped short of convergence). Eq. (20) as printed (target "average") fails here
+    (a 5.5 % compression at step 22): with position_target="average" this test fails (checked)."""
     scene = dataclasses.replace(scenes.preset("hydrostatic"), dx=0.1)
     setup = scenes.build(scene, dtype=jnp.float64, method="isph")
     frames, history = [], []

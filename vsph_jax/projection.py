@@ -70,15 +70,31 @@ Boundary conditions (all from the same Lagrangian):
       the volume-weighted mean of :math:`P^{n+1/2}` (a uniform pressure exerts no net force).
 
 Beyond the paper, ``constraint="position"`` enforces a condition on :math:`J^{n+1}_a = J_a(x_{n+1})`
-itself by Newton iterations whose linear step is the same CG solve (the operator at :math:`x_n`
-approximates the Jacobian :math:`\partial J^{n+1}/\partial\Delta P = \tfrac{\rho_0 \Delta t}{m} A`); it is
-meant to stop the density drift that the velocity-level form lets accumulate. Two targets
-(``position_target`` of :func:`fractional_step`):
+itself by Newton iterations whose linear step is the same CG solve; it is meant to stop the density drift
+that the velocity-level form lets accumulate. The residual of an iterate :math:`\Delta P` is
+
+.. math::
+    F(\Delta P) = S^T\Big[\tfrac{m}{\rho_0\Delta t}\big(J(x_{n+1}(\Delta P)) - J^*\big)
+    + L\,S\Delta P\Big] + C\,(P^{n-1/2} + \Delta P),
+
+:math:`x_{n+1}(\Delta P) = x_n + \Delta t(\tilde v^{n+1/2} - \tfrac{\Delta t}{2} M^{-1}G^T D_w S\Delta P)`,
+:math:`J^*` the target, S the wall-column expansion, C the compliance of a finite bulk modulus and L the
+velocity level's stabilisation (the compact pressure Laplacian). Since
+:math:`\partial J/\partial x = -(\rho_0/\rho^2) G`, the first term's derivative at :math:`x_n` is
+:math:`\tfrac{\Delta t}{2} D_w G M^{-1} G^T D_w`, so :math:`\partial F/\partial\Delta P = A`, the velocity
+level's operator with L and C, evaluated at :math:`x_n`: the iterations :math:`A\delta = -F` are Newton's
+method but for the change of G between :math:`x_n` and :math:`x_{n+1}`. The L term makes the converged
+condition the velocity level's stabilised one (the constraint met up to the penalty :math:`L\Delta P` on the
+increment's roughness, zero for a linear field). Without it in F (until 2026-12-17) the linear step's L was
+not the residual's derivative and the iterations converged by a factor of about 0.85 an iteration (the dam
+break at dx = a/10, float64: 5.8e-4, 3.0e-4, 2.1e-4, ... 8.7e-5 after eight); with it the residual falls from
+5.8e-4 to 8e-7 and 3e-8 (CG's floor) in two. Two targets (``position_target`` of :func:`fractional_step`):
 
 * ``"average"``: eq. (20) as printed, :math:`J^{n+1}_a + J^n_a = 2`. It does not converge here. On the
   hydrostatic tank at H/dx = 10 its residual |J^{n+1} + J^n - 2| grows from 3e-4 to 0.4 within eight steps
   with 1, 3 or 6 Newton iterations, and the run stops at step 15 (a particle leaves the domain; 2026-12-17,
-  bilateral walls); in the dam break at step 9 (22 % compression). Why: the condition fixes only the two
+  bilateral walls); in the dam break at step 9 (22 % compression). With the stabilised residual above: at step
+  22 (5.5 % compression) and step 13 (5.3 %). Why: the condition fixes only the two
   steps' average, so :math:`J^{n+1} = 2 - J^n` mirrors every departure from 1 into the next step. The rows
   just below a free surface keep their constraint (their density, 0.95-1 :math:`\rho_0`, is above the
   free-surface threshold) although their support is deficient, not expanded: J = 1.03 there is asked to become
@@ -688,7 +704,10 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
                     gap = j_new + j_n - 2.0
                 else:  # compressed particles back to rho0, the others keep their J (module docstring)
                     gap = j_new - jnp.maximum(j_n, 1.0)
-                resid = ps.restrict(to_rate * gap) + ps.compliance * (ps.expand(p_old) + dp)
+                # the stabilisation is part of the residual (module docstring): A, L included, is then its
+                # Jacobian at x_n, and the iterations are Newton's up to the change of G over the step
+                resid = (ps.restrict(to_rate * gap + ps.stabilization(ps.expand(dp)))
+                         + ps.compliance * (ps.expand(p_old) + dp))
                 delta, info = solve(-resid)
                 dp = dp + delta
         dp = ps.expand(dp)
