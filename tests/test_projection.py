@@ -428,3 +428,28 @@ def test_standard_form_keeps_the_taylor_green_pressure_bounded():
     assert peaks[False] < 1500.0, peaks
     assert peaks[True] > 5 * peaks[False], peaks  # measured 7538 against 1065 Pa
     assert abs(speeds[False] - 1) < 0.05, speeds
+
+
+def test_position_level_newton_converges():
+    """The position level's residual carries the stabilisation, so the CG step with A (L included) is a Newton
+    step at x_n and the iterations converge: ten steps of the dam break (dx = a/10, float64, bilateral walls) give
+    the same state with 3 and with 8 iterations. Without L in the residual (until 2026-12-17) the iterations
+    gained a factor of about 0.85 each and the two states differed (checked: this test then fails)."""
+    scene = dataclasses.replace(scenes.preset("dam_break"), dx=0.1)
+    setup = scenes.build(scene, dtype=jnp.float64, method="isph")
+    search = neighbor_search(setup.system.space, setup.cutoff, setup.skin)
+    dt = jnp.asarray(setup.dt)
+    finals = []
+    for iterations in (3, 8):
+        init, step = fractional_step(search, constraint="position", wall_contact="bilateral",
+                                     newton_iterations=iterations)
+        nbrs = search.allocate(setup.state.position)
+        state, _ = jax.jit(init)(setup.state, nbrs, setup.system, dt)
+        state, nbrs, stats = driver.chunk_function(step, 10)(state, nbrs, setup.system, dt)
+        assert not bool(jnp.any(stats.overflow)) and not bool(jnp.any(stats.solver_failed))
+        finals.append(state)
+    moved = float(jnp.max(jnp.abs(finals[0].position - setup.state.position)))
+    assert moved > 0.1 * scene.dx  # the column has started to fall
+    assert float(jnp.max(jnp.abs(finals[0].position - finals[1].position))) < 1e-6 * scene.dx
+    p_scale = float(jnp.max(jnp.abs(finals[1].pressure)))
+    assert float(jnp.max(jnp.abs(finals[0].pressure - finals[1].pressure))) < 1e-5 * p_scale
