@@ -573,15 +573,29 @@ def throughput(args) -> dict:
         rows.append(row)
     first = _first_step_time()
     print("first step:", first, flush=True)
+    path = args.out / "bench_throughput.json"
+    old = json.loads(path.read_text()) if args.merge and path.exists() else None
+    report = merge_throughput(old, rows, args.methods, args.dtype, first)
+    _plot_throughput(report, args.out / "bench_throughput.png")
+    return report
+
+
+def merge_throughput(old: dict | None, rows: list, methods, dtype: str, first: dict) -> dict:
+    """The throughput report of ``rows`` (the methods run now), with ``old``'s rows of the other methods kept
+    (``--merge``; each row says when it was measured) and each method's 2D flatness, max over min of the
+    microseconds per particle-step."""
+    today = machine()["date"]
+    rows = [dict(r, date=r.get("date", today)) for r in rows]
+    if old is not None:
+        old_date = old.get("machine", {}).get("date")
+        rows = [dict(r, date=r.get("date", old_date)) for r in old["rows"] if r["method"] not in methods] + rows
     flat = {}
-    for method in args.methods:
+    for method in dict.fromkeys(r["method"] for r in rows):
         per = [r["us_per_particle_step"] for r in rows if r["method"] == method and r.get("dimension") == 2
                and "us_per_particle_step" in r]
         flat[method] = None if not per else max(per) / min(per)
-    report = {"benchmark": "throughput", "machine": machine(), "dtype": args.dtype, "scene": "dam_break from rest",
-              "rows": rows, "first_step": first, "flatness_max_over_min_2d": flat, "flatness_target": 1.5}
-    _plot_throughput(report, args.out / "bench_throughput.png")
-    return report
+    return {"benchmark": "throughput", "machine": machine(), "dtype": dtype, "scene": "dam_break from rest",
+            "rows": rows, "first_step": first, "flatness_max_over_min_2d": flat, "flatness_target": 1.5}
 
 
 def _plot_throughput(report, path):
@@ -1024,7 +1038,7 @@ def main(argv=None):
                     help="chart, stability, peers: the cases to run (with --merge the others' stored runs are kept)")
     ap.add_argument("--install", action="store_true", help="peers: install each peer into its own venv first")
     ap.add_argument("--work", default="/tmp/vsph_peers_work", help="peers: scratch folder for their outputs")
-    ap.add_argument("--merge", action="store_true", help="chart, stability, peers: keep the other methods' (peers: "
+    ap.add_argument("--merge", action="store_true", help="chart, stability, peers, throughput: keep the other methods' (peers: "
                                                            "cases') runs of the existing OUT/bench_<what>.json")
     ap.add_argument("--from-json", action="store_true", help="chart: recompute errors and the picture from the "
                                                                  "runs in OUT/bench_chart.json")
