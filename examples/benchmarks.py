@@ -66,7 +66,7 @@ ADAPTIVE_FACTOR = 3.0
 # interval / m, m from the chunk before's max speed) and the halving: measured 2026-12-17 on SPlisHSPlasH's geometry,
 # cfl 0.6 / 0.75 / 0.9: 382 / 313 / 283 steps, 8.8 / 6.9 / 7.6 s run, against 378 steps, 9.4 s at 3 x the default
 # dt; cfl 1.1 failed at t ~ 0.2 s after four halvings; on PySPH's geometry cfl 0.75 took 276 steps, 8.5 s
-# against 265 steps, 6.6 s at 3 x (one run each)
+# against 265 steps, 6.6 s at 3 x (one run each); in the peers run after it 10.3 against 9.4 s and 10.1 against 6.7 s
 CFL_ADAPTIVE = 0.75
 # the projection's Taylor-Green settings (README, "Taylor-Green with the projection"; validate_taylor_green_shifting_isph.json)
 STANDARD_TGV = STANDARD | {"shifting": "0.3", "perturbation": "0.05", "cfl": "0.5", "kernel": "wendland_c2",
@@ -909,10 +909,10 @@ def peers(args) -> dict:
     dam, tgv = "dam_break" in args.cases, "taylor_green" in args.cases
     # vsph_jax: the projection at SPlisHSPlasH's geometry (dam_break_splishsplash), the paper's form and the
     # standard form, default and doubled dt; and the standard form at ADAPTIVE_FACTOR times the default dt with
-    # the driver's adaptive halving (a chunk that faults is redone at dt / 2: the far-wall impact)
-    runs = [(over, f, False) for over in (variants("isph", "dam_break")[:1 if args.small else None] if dam else [])
+    # the driver's adaptive halving (a chunk that faults is redone at dt / 2: the far-wall impact), and the same
+    # with the speed-adaptive step at CFL_ADAPTIVE: (scene overrides, dt factor, adaptive, cfl)
+    runs = [(over, f, False, None) for over in (variants("isph", "dam_break")[:1 if args.small else None] if dam else [])
             for f in ([1.0] if args.small else [1.0, 2.0])]
-    runs = [(over, f, False, None) for over, f, _ in runs]
     if dam and not args.small:
         runs += [(STANDARD, ADAPTIVE_FACTOR, True, None), (STANDARD, 1.0, True, CFL_ADAPTIVE)]
     for over, f, adaptive, cfl in runs:
@@ -930,7 +930,7 @@ def peers(args) -> dict:
         print({k: r[k] for k in ("method", "wall_time_s", "steps", "fluid")}, flush=True)
     if not args.small:
         # vsph_jax at PySPH's dam_break_2d geometry and particle count (scene dam_break_pysph), both forms, and the
-        # standard form at ADAPTIVE_FACTOR times the default dt with adaptive halving
+        # standard form at ADAPTIVE_FACTOR times the default dt with adaptive halving, and at CFL_ADAPTIVE
         for over, f, adaptive, cfl in ([(v, 1.0, False, None) for v in variants("isph", "dam_break")]
                                        + [(STANDARD, ADAPTIVE_FACTOR, True, None), (STANDARD, 1.0, True, CFL_ADAPTIVE)]
                                        if dam else []):

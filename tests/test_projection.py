@@ -167,8 +167,8 @@ def test_step_solves_euler_lagrange_of_eq23():
 
 @pytest.mark.parametrize("constraint", [
     "velocity",
-    # the position level (its default target J^{n+1} = max(J^n, 1)): passed in 95 s on 2026-12-17 (about 30 s since
-    # its Newton residual carries the stabilisation), too long for
+    # the position level (its default target J^{n+1} = max(J^n, 1)): passed in 95 s on 2026-12-17 (and again since
+    # its Newton residual carries the stabilisation: 34 s with the H/dx = 10 test on two workers), too long for
     # the suite, which runs test_position_level_holds_a_tank_at_rest at H/dx = 10 instead (eq. 20 as printed
     # ran for > 300 s and grew to 15 GB here)
     pytest.param("position", marks=pytest.mark.slow),
