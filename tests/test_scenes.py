@@ -245,3 +245,19 @@ def test_fluid_wall_overlap_search_equals_all_pairs():
             assert found is not None and found[1] == pytest.approx(dist[i, j], abs=1e-12)
         else:
             assert found is None
+
+
+def test_constraint_field_reaches_the_projection_and_needs_bilateral_walls():
+    """Scene.constraint: "position" adds the position level to the projection's options (the default adds
+    nothing, so the default's recorded options stay); with unilateral walls it is refused, naming the field."""
+    tgv = scenes.preset("taylor_green")
+    assert "constraint" not in tgv.projection_options
+    assert scenes.apply_overrides(tgv, {"constraint": "position"}).projection_options["constraint"] == "position"
+    with pytest.raises(scenes.SceneError, match=r"constraint.*'sideways'.*allowed"):
+        scenes.apply_overrides(tgv, {"constraint": "sideways"})
+    dam = scenes.preset("dam_break")
+    assert dam.contact == "unilateral"
+    with pytest.raises(scenes.SceneError, match=r"constraint.*bilateral"):
+        scenes.apply_overrides(dam, {"constraint": "position"})
+    both = scenes.apply_overrides(dam, {"constraint": "position", "wall_contact": "bilateral"})
+    assert both.projection_options["constraint"] == "position" and both.projection_options["wall_contact"] == "bilateral"

@@ -49,6 +49,9 @@ WALL_CONTACT = ("auto", "bilateral", "unilateral")
 # constraint, or the standard first-order projection with density feedback
 PROJECTION_FORMS = {"central": {},
                     "standard": {"theta": 0.0, "incremental": False, "density_feedback": 1.0}}
+# the projection's constraint (fractional_step(constraint=...)): the paper's velocity level, or the position level
+# (Newton iterations on J(x_{n+1}); bilateral walls only)
+CONSTRAINTS = ("velocity", "position")
 VELOCITY_FIELDS = ("zero", "taylor_green")
 H_FACTOR_RANGE = (1.0, 2.0)  # h/dx allowed for both kernels (support 2h)
 
@@ -90,6 +93,7 @@ class Scene:
     headroom: float = 0.0
     wall_contact: str = "auto"
     projection: str = "central"
+    constraint: str = "velocity"
     pressure_stabilization: float = STABILIZATION
     shifting: float = 0.0
     perturbation: float = 0.0
@@ -116,9 +120,12 @@ class Scene:
         """Keyword arguments of :func:`vsph_jax.projection.fractional_step` for this scene: its wall
         contact, its ``projection`` form (``PROJECTION_FORMS``), in a box periodic on every axis no
         free-surface detection (a particle rarefied by the flow keeps its constraint), and with a free
-        surface a compression-only density feedback (see :func:`~vsph_jax.projection.fractional_step`)."""
+        surface a compression-only density feedback, and the position level when ``constraint`` asks for it
+        (see :func:`~vsph_jax.projection.fractional_step`)."""
         options = ({"wall_contact": self.contact, "stabilization": self.pressure_stabilization}
                    | PROJECTION_FORMS[self.projection])
+        if self.constraint != "velocity":  # the default's options stay as they were (checkpoints record them)
+            options["constraint"] = self.constraint
         if self.walls == "none":  # periodic on every axis: no free surface to detect
             options["free_surface_threshold"] = 0.0
         if options.get("density_feedback") and self.has_free_surface:
@@ -152,7 +159,7 @@ def _validate(s: Scene):
     if isinstance(s.dim, bool) or not isinstance(s.dim, int) or s.dim not in (2, 3):
         _fail(n, "dim", s.dim, "allowed: 2 or 3 (an integer)")
     for fname in ("walls", "kernel", "equation_of_state", "initial_velocity", "description", "wall_contact",
-                  "projection"):
+                  "projection", "constraint"):
         if not isinstance(getattr(s, fname), str):
             _fail(n, fname, getattr(s, fname), "expected a string")
     for fname in ("no_slip", "allow_tension", "hydrostatic_start", "compressible_projection"):
@@ -192,10 +199,13 @@ def _validate(s: Scene):
               f"(fewer neighbours than h/dx = 1 gives are too few for the summation density, more than 2 is "
               f"needlessly costly)")
     choices = {"kernel": tuple(sorted(KERNELS)), "equation_of_state": EOS, "walls": WALLS, "wall_contact": WALL_CONTACT,
-               "projection": tuple(PROJECTION_FORMS), "initial_velocity": VELOCITY_FIELDS}
+               "projection": tuple(PROJECTION_FORMS), "initial_velocity": VELOCITY_FIELDS, "constraint": CONSTRAINTS}
     for fname, allowed in choices.items():
         if getattr(s, fname) not in allowed:
             _fail(n, fname, getattr(s, fname), f"allowed: {allowed}")
+    if s.constraint == "position" and s.contact == "unilateral":
+        _fail(n, "constraint", s.constraint, f"the position level needs bilateral walls; this scene's wall contact is "
+              f"unilateral (wall_contact={s.wall_contact!r} with walls={s.walls!r}): set wall_contact = 'bilateral'")
     for fname in ("gravity", "lid_velocity"):
         v = getattr(s, fname)
         if v is not None and (not isinstance(v, tuple) or len(v) != s.dim or not all(_finite_number(x) for x in v)):
