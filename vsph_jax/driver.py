@@ -371,10 +371,12 @@ def simulate(
             raise SimulationError(f"initial pressure solve did not converge (relative residual "
                                   f"{float(info.residual):.3g})", 0, float(state.time), last_good_state=state)
     compiled = {}
-    # the speed-adaptive step (cfl): its floor from the limits that do not depend on the speed
-    skip = ("advective", "acoustic") if method == "isph" else ("advective",)
-    other_limit = min((v for k, v in setup.dt_limits.items() if v is not None and k not in skip), default=math.inf)
-    smoothing = float(system.model.h)
+    if cfl is not None:
+        # the speed-adaptive step: its least m from the limits that do not depend on the speed, once
+        skip = ("advective", "acoustic") if method == "isph" else ("advective",)
+        other_limit = min((v for k, v in setup.dt_limits.items() if v is not None and k not in skip), default=math.inf)
+        least_m = max(1, math.ceil(dt / other_limit - 1e-9))
+        smoothing = float(system.model.h)
 
     def sub_chunks(s) -> int:
         """How many sub-chunks of dt / m a chunk from ``s`` runs (1 without ``cfl``): see ``cfl``."""
@@ -384,8 +386,7 @@ def simulate(
         if speed is None:
             fluid = np.asarray(system.particles.fluid)
             speed = float(np.max(np.linalg.norm(np.asarray(s.velocity)[fluid], axis=-1), initial=0.0))
-        m = max(1, math.ceil(dt / other_limit - 1e-9))
-        return max(m, math.ceil(dt * speed / (cfl * smoothing) - 1e-9)) if speed > 0 else m
+        return max(least_m, math.ceil(dt * speed / (cfl * smoothing) - 1e-9)) if speed > 0 else least_m
 
     def summary(status: str, final_nbrs) -> dict:
         wall = _time.perf_counter() - wall_start
