@@ -121,22 +121,15 @@ def run_case(case: str, method: str, resolution, factor: float, t_end: float, dt
     base_dt = setup.dt
     setup = dataclasses.replace(setup, dt=scene.frame_interval if cfl is not None else factor * base_dt)
     frames = []
-    re_number = scene.reference_speed / scene.viscosity if scene.viscosity else None
     dx = scene.dx
 
     def on_frame(_, f):
         t = float(f["time"])
-        fluid = f["kind"] == 0
-        x, v = f["position"][fluid].astype(np.float64), f["velocity"][fluid].astype(np.float64)
         row = {"time": t}
         if case == "taylor_green":
-            decay = math.exp(-8 * math.pi**2 * t / re_number)
-            k = 2 * math.pi
-            ux = -decay * np.cos(k * x[:, 0]) * np.sin(k * x[:, 1])
-            uy = decay * np.sin(k * x[:, 0]) * np.cos(k * x[:, 1])
-            row["l2_error"] = math.sqrt(np.mean((v[:, 0] - ux) ** 2 + (v[:, 1] - uy) ** 2) / np.mean(ux**2 + uy**2))
-            row["max_speed_error"] = float(np.max(np.linalg.norm(v, axis=1))) / decay - 1.0
+            row.update(scenes.taylor_green_errors(scene, f))  # where the staggered velocity lives: see there
         else:
+            x = f["position"][f["kind"] == 0].astype(np.float64)
             row["front"] = float(x[:, 0].max())
             near = x[:, 0] < 1.5 * dx
             row["height"] = float(x[near, 1].max()) if near.any() else float("nan")

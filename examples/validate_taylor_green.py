@@ -13,12 +13,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 import time
 from pathlib import Path
-
-import numpy as np
 
 HERE = Path(__file__).resolve().parent
 
@@ -33,19 +30,11 @@ def run(method, n, t_end, dtype, overrides=None):
                                                                   "frame_interval": str(min(0.1, t_end)),
                                                                   **(overrides or {})})
     setup = scenes.build(scene, dtype=getattr(jnp, dtype), method=method)
-    re = scene.reference_speed * 1.0 / scene.viscosity
     rows = []
 
     def on_frame(_, f):
-        t = float(f["time"])
-        x, v = f["position"].astype(np.float64), f["velocity"].astype(np.float64)
-        decay = math.exp(-8 * math.pi**2 * t / re)
-        k = 2 * math.pi
-        ux = -decay * np.cos(k * x[:, 0]) * np.sin(k * x[:, 1])
-        uy = decay * np.sin(k * x[:, 0]) * np.cos(k * x[:, 1])
-        l2 = math.sqrt(np.mean((v[:, 0] - ux) ** 2 + (v[:, 1] - uy) ** 2) / np.mean(ux**2 + uy**2))
-        vmax = float(np.max(np.linalg.norm(v, axis=1)))
-        rows.append({"time": t, "max_speed_error": vmax / decay - 1.0, "l2_error": l2})
+        # the staggered velocity compared where it lives, the step's midpoint (scenes.taylor_green_errors)
+        rows.append({"time": float(f["time"]), **scenes.taylor_green_errors(scene, f)})
 
     t0 = time.perf_counter()
     failure = None

@@ -58,7 +58,7 @@ def test_sigkill_then_resume_equals_uninterrupted_run_bit_for_bit(tmp_path, caps
     frames = _frames(out)
     assert sorted(frames) == sorted(reference)
     for i, frame in frames.items():
-        for key in ("position", "velocity", "density", "pressure", "time"):
+        for key in ("position", "velocity", "density", "pressure", "time", "dt"):
             np.testing.assert_array_equal(frame[key], reference[i][key], err_msg=f"frame {i} {key}")
     np.testing.assert_array_equal(frames[max(frames)]["position"], np.asarray(result.state.position))
 

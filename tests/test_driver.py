@@ -123,6 +123,7 @@ def test_adaptive_halves_dt_and_keeps_the_chunk_plan(dam, monkeypatch):
     assert result.summary["steps"] == 4 * planned and result.summary["dt"] == plan_dt
     assert [h["halvings"] for h in result.history] == [2, 2]
     assert [float(f["time"]) for f in frames] == pytest.approx([0.0, 0.05, 0.1], abs=1e-12)
+    assert [float(f["dt"]) for f in frames] == [0.0, plan_dt / 4, plan_dt / 4]  # the step that made the frame
     # the same as a plain run at a quarter of the planned dt
     monkeypatch.undo()
     quarter = driver.simulate(dataclasses.replace(dam, dt=plan_dt / 4))

@@ -261,3 +261,24 @@ def test_constraint_field_reaches_the_projection_and_needs_bilateral_walls():
         scenes.apply_overrides(dam, {"constraint": "position"})
     both = scenes.apply_overrides(dam, {"constraint": "position", "wall_contact": "bilateral"})
     assert both.projection_options["constraint"] == "position" and both.projection_options["wall_contact"] == "bilateral"
+
+
+def test_taylor_green_errors_compare_the_staggered_velocity_at_the_step_midpoint():
+    """A frame's velocity v^{n-1/2} is the exact field at the step's midpoint x^n - dt/2 v: no error there;
+    the same frame read at x^n (no dt) shows the dt/2 lag; the max-speed error is the decay's."""
+    scene = dataclasses.replace(scenes.preset("taylor_green"), dx=1.0 / 20)
+    mid = np.stack(np.meshgrid((np.arange(20) + 0.5) / 20, (np.arange(20) + 0.5) / 20), -1).reshape(-1, 2)
+    t, dt = 0.3, 0.02
+    v = scenes.taylor_green_velocity(scene, mid, t)
+    decay = np.exp(-8 * np.pi**2 * scene.viscosity * t)  # 2 k^2 nu t with k = 2 pi
+    np.testing.assert_allclose(v[:, 0], -decay * np.cos(2 * np.pi * mid[:, 0]) * np.sin(2 * np.pi * mid[:, 1]))
+    frame = {"position": mid + 0.5 * dt * 1.02 * v, "velocity": 1.02 * v, "kind": np.zeros(len(mid), np.int32),
+             "time": np.asarray(t), "dt": np.asarray(dt)}
+    err = scenes.taylor_green_errors(scene, frame)
+    assert err["l2_error"] == pytest.approx(0.02, rel=1e-9)
+    peak = np.max(np.linalg.norm(v, axis=1)) / decay
+    assert err["max_speed_error"] == pytest.approx(1.02 * peak - 1.0, rel=1e-9)
+    frame.update(position=mid + 0.5 * dt * v, velocity=v)
+    assert scenes.taylor_green_errors(scene, frame)["l2_error"] < 1e-12
+    lagged = scenes.taylor_green_errors(scene, {k: frame[k] for k in frame if k != "dt"})["l2_error"]
+    assert 0.5 * np.pi * dt < lagged < 2 * np.pi * dt  # about |grad p|/rho dt/2 over |u|: pi sqrt(2) dt/2

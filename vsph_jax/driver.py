@@ -162,8 +162,14 @@ def chunk_function(step_fn, n_steps: int, check: FaultCheck | None = None):
     return jax.jit(chunk)
 
 
-def frame_data(state: State, nbrs, system: System, method: str) -> dict:
-    """Host arrays for one output frame; density is evaluated at the frame's positions."""
+def frame_data(state: State, nbrs, system: System, method: str, dt=0.0) -> dict:
+    r"""Host arrays for one output frame; density is evaluated at the frame's positions.
+
+    ``velocity`` is the state's: for fluid particles the staggered :math:`v^{n-1/2}` of both schemes, the
+    mean velocity of the last step, which belongs to its midpoint :math:`x^n - \tfrac{\Delta t}{2} v^{n-1/2}`
+    rather than to :math:`x^n`; ``dt`` is that step's length (0 for the initial state, whose velocity is the
+    given field at :math:`x^0`), so that a comparison with a field known in space can be made where the
+    velocity lives (:func:`vsph_jax.scenes.taylor_green_errors`)."""
     rho = _frame_density(state.position, nbrs, system)
     p = pressure(rho, system) if method == "wcsph" else state.pressure  # projection: P at t_n
     return {
@@ -173,6 +179,7 @@ def frame_data(state: State, nbrs, system: System, method: str) -> dict:
         "pressure": np.asarray(p),
         "kind": np.asarray(system.particles.kind),
         "time": np.asarray(state.time),
+        "dt": np.asarray(dt, np.float64),
     }
 
 
@@ -352,7 +359,7 @@ def simulate(
     wall_start = _time.perf_counter()
     counters = {"reallocations": 0, "retries": 0, "steps": 0, "chunks": 0, "frame": 0, "max_speed": 0.0,
                 "max_compression": -math.inf, "energy_initial": None, "volume_initial": None, "checkpoints": 0,
-                "speed_last": None, "dt_min": None}
+                "speed_last": None, "dt_min": None, "dt_last": 0.0}
     history = []
     resumed_from = None
     if resume is not None:
@@ -523,7 +530,7 @@ def simulate(
                 continue
             if adaptive:
                 fault["reason"] += f" (after {max_halvings} halvings of dt)"
-            frame = frame_data(s, nb, system, method)
+            frame = frame_data(s, nb, system, method, counters["dt_last"])
             raise SimulationError(fault["reason"], fault["step"], fault["time"], particle=fault["particle"],
                                   value=fault["value"], last_good_state=s, last_good_frame=frame,
                                   checkpoint=make_checkpoint(s, nb), summary=summary("failed", nb))
@@ -547,6 +554,7 @@ def simulate(
             counters["steps"] += chunk * n_sub
             counters["speed_last"] = summary_chunk["max_speed"]
             counters["dt_min"] = min(dt / n_sub, counters["dt_min"] or math.inf)
+            counters["dt_last"] = dt / n_sub
             counters["chunks"] = k + 1
             counters["max_speed"] = max(counters["max_speed"], summary_chunk["max_speed"])
             counters["max_compression"] = max(counters["max_compression"], summary_chunk["max_compression"])
@@ -565,7 +573,7 @@ def simulate(
             if (k + 1) % chunks_per_frame == 0:
                 counters["frame"] += 1
                 if on_frame is not None:
-                    on_frame(counters["frame"], frame_data(state, nbrs, system, method))
+                    on_frame(counters["frame"], frame_data(state, nbrs, system, method, counters["dt_last"]))
             if checkpoint_every is not None and on_checkpoint is not None and (k + 1) % checkpoint_every == 0 \
                     and k + 1 < total_chunks:
                 counters["checkpoints"] += 1

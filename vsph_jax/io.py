@@ -16,7 +16,7 @@ import numpy as np
 
 __all__ = ["atomic_write", "write_frame", "write_summary", "read_frame", "check_output_dir"]
 
-FRAME_FIELDS = ("position", "velocity", "density", "pressure", "kind", "time")
+FRAME_FIELDS = ("position", "velocity", "density", "pressure", "kind", "time", "dt")
 
 
 def check_output_dir(path) -> Path:
@@ -105,7 +105,7 @@ def _write_vtu(tmp, frame):
             "pressure": np.asarray(frame["pressure"], np.float64),
             "kind": np.asarray(frame["kind"], np.int32),
         },
-        field_data={"time": np.array([float(frame["time"])])},
+        field_data={"time": np.array([float(frame["time"])]), "dt": np.array([float(frame["dt"])])},
     )
     mesh.write(tmp, file_format="vtu")
 

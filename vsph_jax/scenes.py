@@ -39,7 +39,7 @@ from .projection import STABILIZATION
 from .shifting import ParticleShifting
 
 __all__ = ["Scene", "Setup", "SceneError", "PRESETS", "preset", "build", "build_from_particles", "load_toml", "apply_overrides",
-           "scene_to_dict", "scene_from_dict"]
+           "scene_to_dict", "scene_from_dict", "taylor_green_velocity", "taylor_green_errors"]
 
 KERNELS = {"cubic_spline": CubicSpline, "wendland_c2": WendlandC2}
 EOS = ("tait", "quadratic")
@@ -464,13 +464,46 @@ def make_kernel(scene: Scene) -> Kernel:
 
 def _velocity_field(scene: Scene, x: np.ndarray) -> np.ndarray:
     if scene.initial_velocity == "taylor_green":
-        length = scene.upper[0] - scene.lower[0]
-        k = 2 * math.pi / length
-        u = scene.reference_speed
-        vx = -u * np.cos(k * x[:, 0]) * np.sin(k * x[:, 1])
-        vy = u * np.sin(k * x[:, 0]) * np.cos(k * x[:, 1])
-        return np.stack([vx, vy], axis=-1)
+        return taylor_green_velocity(scene, x)
     return np.zeros_like(x)
+
+
+def taylor_green_velocity(scene: Scene, position, time: float = 0.0) -> np.ndarray:
+    r"""The Taylor-Green field of ``scene`` (``initial_velocity = "taylor_green"``, a periodic box of side L)
+    at ``time``: :math:`u = U e^{-2k^2\nu t}(-\cos kx \sin ky,\ \sin kx \cos ky)`, :math:`k = 2\pi/L`
+    (an exact solution of the Navier-Stokes equations; the preset has U = 1, L = 1, Re = U L/nu = 100)."""
+    x = np.asarray(position, np.float64)
+    length = scene.upper[0] - scene.lower[0]
+    k = 2 * math.pi / length
+    u = scene.reference_speed * math.exp(-2 * k**2 * scene.viscosity * time)
+    kx, ky = k * (x[:, 0] - scene.lower[0]), k * (x[:, 1] - scene.lower[1])
+    return np.stack([-u * np.cos(kx) * np.sin(ky), u * np.sin(kx) * np.cos(ky)], axis=-1)
+
+
+def taylor_green_errors(scene: Scene, frame: dict) -> dict:
+    r"""A frame's errors against the analytic Taylor-Green field (:func:`taylor_green_velocity`), over its
+    fluid particles: ``max_speed_error``, :math:`\max_a |v_a| / (U e^{-2k^2\nu t}) - 1` (the decay of the
+    maximum speed), and ``l2_error``, :math:`\|v - u\|_2 / \|u\|_2`.
+
+    Where the field is evaluated. A frame's velocity is the staggered :math:`v^{n-1/2}`, the mean velocity
+    of the step that ended at :math:`x^n` (:func:`vsph_jax.driver.frame_data`); it belongs to the step's
+    midpoint :math:`x^n - \tfrac{\Delta t}{2} v^{n-1/2}`, where u is evaluated (``frame["dt"]`` is the step;
+    frames without it are taken at :math:`x^n`). Compared at :math:`x^n` instead, the L2 error carries the
+    particle acceleration times :math:`\Delta t/2` (the centripetal :math:`|\nabla p|/\rho`, about
+    :math:`\pi U^2` here): 0.034 against 0.0067 at the first frame of the projection at 50 x 50
+    (dt = 0.017; 2026-12-18), a term proportional to dt that penalised large steps in the speed-accuracy
+    chart. The time is :math:`t_n`: the start takes the given field as :math:`v^{-1/2}`, so the viscous decay
+    of the velocities runs half a step ahead (L2 0.0086 at the same frame with :math:`t_n - \Delta t/2`,
+    the difference a uniform 0.66 % in amplitude)."""
+    fluid = np.asarray(frame["kind"]) == 0
+    x = np.asarray(frame["position"], np.float64)[fluid]
+    v = np.asarray(frame["velocity"], np.float64)[fluid]
+    t = float(frame["time"])
+    u = taylor_green_velocity(scene, x - 0.5 * float(frame.get("dt", 0.0)) * v, t)
+    decay = scene.reference_speed * math.exp(-2 * (2 * math.pi / (scene.upper[0] - scene.lower[0]))**2
+                                              * scene.viscosity * t)
+    return {"max_speed_error": float(np.max(np.linalg.norm(v, axis=1))) / decay - 1.0,
+            "l2_error": math.sqrt(np.sum((v - u) ** 2) / np.sum(u**2))}
 
 
 def _hydrostatic_compression(scene: Scene, pos: np.ndarray, top: float) -> np.ndarray:
