@@ -271,7 +271,8 @@ def chart(args) -> dict:
                     "reference": {"resolution": ref["resolution"], "factor": ref["factor"]}}
                 r["front_vs_martin_moyce"] = dam_error_vs_martin_moyce(r)
             runs.extend(dam)
-    return finish_chart(kept + runs, args, t_tgv, t_dam)
+    today = machine()["date"]
+    return finish_chart(kept + [dict(r, date=today) for r in runs], args, t_tgv, t_dam)
 
 
 def _stored_report(args, name: str, field: str, t_end) -> dict | None:
@@ -292,7 +293,9 @@ def _kept_runs(args, name: str, t_end: dict) -> list:
     old = _stored_report(args, name, "t_end", t_end)
     if old is None:
         return []
-    return [r for r in old["runs"] if r["method"] not in args.methods or r["case"] not in args.cases]
+    # each kept run says when it was measured (the report's machine entry is the new run's)
+    return [dict(r, date=r.get("date", old["machine"]["date"])) for r in old["runs"]
+            if r["method"] not in args.methods or r["case"] not in args.cases]
 
 
 def finish_chart(runs, args, t_tgv, t_dam) -> dict:
@@ -374,7 +377,7 @@ def stability(args) -> dict:
                         runs.append(r)
                         _say(r)
     methods = [m for m in ("wcsph", "isph") if m in args.methods or any(r["method"] == m for r in kept)]
-    runs = kept + runs
+    runs = kept + [dict(r, date=machine()["date"]) for r in runs]
     report = {"benchmark": "stability map", "machine": machine(), "dtype": args.dtype,
               "energy_tolerance": ENERGY_TOLERANCE, "t_end": {"dam_break": t_dam, "taylor_green": t_tgv},
               "particle_shifting": {"wcsph": SHIFTING, "isph": STANDARD_TGV},
