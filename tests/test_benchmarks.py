@@ -39,6 +39,23 @@ def test_tgv_error_needs_the_frame_and_no_failure(bench):
     assert bench.tgv_error_at(dict(run, failure={"reason": "x"}), 1.0) is None
 
 
+def test_merge_keeps_the_other_runs_with_the_date_they_were_measured(bench, tmp_path):
+    import argparse
+    import json
+
+    stored = {"machine": {"date": "2026-12-16"}, "t_end": {"taylor_green": 1.0, "dam_break": 0.6},
+              "runs": [{"method": "wcsph", "case": "taylor_green"}, {"method": "isph", "case": "dam_break"},
+                       {"method": "isph", "case": "taylor_green"}, {"method": "wcsph", "case": "dam_break", "date": "2026-12-14"}]}
+    (tmp_path / "bench_chart.json").write_text(json.dumps(stored))
+    args = argparse.Namespace(merge=True, out=tmp_path, methods=["isph"], cases=["taylor_green"])
+    kept = bench._kept_runs(args, "bench_chart.json", stored["t_end"])
+    # the isph Taylor-Green run is redone; the others stay, each with its own date (or the report's)
+    assert [(r["method"], r["case"], r["date"]) for r in kept] == [
+        ("wcsph", "taylor_green", "2026-12-16"), ("isph", "dam_break", "2026-12-16"), ("wcsph", "dam_break", "2026-12-14")]
+    with pytest.raises(SystemExit, match="ran to"):
+        bench._kept_runs(args, "bench_chart.json", {"taylor_green": 2.0, "dam_break": 0.6})
+
+
 @pytest.mark.parametrize("reason,kind", [
     (None, "stable"), ("non-finite position or velocity", "NaN"), ("particle left the domain", "left domain"),
     ("fluid particle crossed a wall", "through wall"), ("pressure solve did not converge (relative residual 1)", "CG"),
