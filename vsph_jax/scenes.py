@@ -468,14 +468,19 @@ def _velocity_field(scene: Scene, x: np.ndarray) -> np.ndarray:
     return np.zeros_like(x)
 
 
+def _taylor_green_amplitude(scene: Scene, time: float) -> float:
+    """U e^{-2 k^2 nu t}, k = 2 pi / L: the Taylor-Green field's largest speed at ``time``."""
+    k = 2 * math.pi / (scene.upper[0] - scene.lower[0])
+    return scene.reference_speed * math.exp(-2 * k**2 * scene.viscosity * time)
+
+
 def taylor_green_velocity(scene: Scene, position, time: float = 0.0) -> np.ndarray:
     r"""The Taylor-Green field of ``scene`` (``initial_velocity = "taylor_green"``, a periodic box of side L)
     at ``time``: :math:`u = U e^{-2k^2\nu t}(-\cos kx \sin ky,\ \sin kx \cos ky)`, :math:`k = 2\pi/L`
     (an exact solution of the Navier-Stokes equations; the preset has U = 1, L = 1, Re = U L/nu = 100)."""
     x = np.asarray(position, np.float64)
-    length = scene.upper[0] - scene.lower[0]
-    k = 2 * math.pi / length
-    u = scene.reference_speed * math.exp(-2 * k**2 * scene.viscosity * time)
+    k = 2 * math.pi / (scene.upper[0] - scene.lower[0])
+    u = _taylor_green_amplitude(scene, time)
     kx, ky = k * (x[:, 0] - scene.lower[0]), k * (x[:, 1] - scene.lower[1])
     return np.stack([-u * np.cos(kx) * np.sin(ky), u * np.sin(kx) * np.cos(ky)], axis=-1)
 
@@ -490,8 +495,8 @@ def taylor_green_errors(scene: Scene, frame: dict) -> dict:
     midpoint :math:`x^n - \tfrac{\Delta t}{2} v^{n-1/2}`, where u is evaluated (``frame["dt"]`` is the step;
     frames without it are taken at :math:`x^n`). Compared at :math:`x^n` instead, the L2 error carries the
     particle acceleration times :math:`\Delta t/2` (the centripetal :math:`|\nabla p|/\rho`, about
-    :math:`\pi U^2` here): 0.034 against 0.0067 at the first frame of the projection at 50 x 50
-    (dt = 0.017; 2026-12-18), a term proportional to dt that penalised large steps in the speed-accuracy
+    :math:`\pi U^2` here): 0.034 against 0.0067 at the first frame (t = 1/30) of the projection's position
+    level at 50 x 50 (dt = 0.017, the validation's settings; 2026-12-18), a term proportional to dt that penalised large steps in the speed-accuracy
     chart. The time is :math:`t_n`: the start takes the given field as :math:`v^{-1/2}`, so the viscous decay
     of the velocities runs half a step ahead (L2 0.0086 at the same frame with :math:`t_n - \Delta t/2`,
     the difference a uniform 0.66 % in amplitude)."""
@@ -500,9 +505,7 @@ def taylor_green_errors(scene: Scene, frame: dict) -> dict:
     v = np.asarray(frame["velocity"], np.float64)[fluid]
     t = float(frame["time"])
     u = taylor_green_velocity(scene, x - 0.5 * float(frame.get("dt", 0.0)) * v, t)
-    decay = scene.reference_speed * math.exp(-2 * (2 * math.pi / (scene.upper[0] - scene.lower[0]))**2
-                                              * scene.viscosity * t)
-    return {"max_speed_error": float(np.max(np.linalg.norm(v, axis=1))) / decay - 1.0,
+    return {"max_speed_error": float(np.max(np.linalg.norm(v, axis=1))) / _taylor_green_amplitude(scene, t) - 1.0,
             "l2_error": math.sqrt(np.sum((v - u) ** 2) / np.sum(u**2))}
 
 
