@@ -271,8 +271,12 @@ def chart(args) -> dict:
                     "reference": {"resolution": ref["resolution"], "factor": ref["factor"]}}
                 r["front_vs_martin_moyce"] = dam_error_vs_martin_moyce(r)
             runs.extend(dam)
-    today = machine()["date"]
-    return finish_chart(kept + [dict(r, date=today) for r in runs], args, t_tgv, t_dam)
+    return finish_chart(kept + _dated(runs, machine()["date"]), args, t_tgv, t_dam)
+
+
+def _dated(entries: list, date) -> list:
+    """Copies of ``entries`` that each say when they were measured: their own ``date``, else ``date``."""
+    return [dict(r, date=r.get("date", date)) for r in entries]
 
 
 def _stored_report(args, name: str, field: str, t_end) -> dict | None:
@@ -294,8 +298,8 @@ def _kept_runs(args, name: str, t_end: dict) -> list:
     if old is None:
         return []
     # each kept run says when it was measured (the report's machine entry is the new run's)
-    return [dict(r, date=r.get("date", old["machine"]["date"])) for r in old["runs"]
-            if r["method"] not in args.methods or r["case"] not in args.cases]
+    return _dated([r for r in old["runs"] if r["method"] not in args.methods or r["case"] not in args.cases],
+                  old["machine"]["date"])
 
 
 def finish_chart(runs, args, t_tgv, t_dam) -> dict:
@@ -377,7 +381,7 @@ def stability(args) -> dict:
                         runs.append(r)
                         _say(r)
     methods = [m for m in ("wcsph", "isph") if m in args.methods or any(r["method"] == m for r in kept)]
-    runs = kept + [dict(r, date=machine()["date"]) for r in runs]
+    runs = kept + _dated(runs, machine()["date"])
     report = {"benchmark": "stability map", "machine": machine(), "dtype": args.dtype,
               "energy_tolerance": ENERGY_TOLERANCE, "t_end": {"dam_break": t_dam, "taylor_green": t_tgv},
               "particle_shifting": {"wcsph": SHIFTING, "isph": STANDARD_TGV},
@@ -580,11 +584,9 @@ def merge_throughput(old: dict | None, rows: list, methods, dtype: str, first: d
     """The throughput report of ``rows`` (the methods run now), with ``old``'s rows of the other methods kept
     (``--merge``; each row says when it was measured) and each method's 2D flatness, max over min of the
     microseconds per particle-step."""
-    today = machine()["date"]
-    rows = [dict(r, date=r.get("date", today)) for r in rows]
+    rows = _dated(rows, machine()["date"])
     if old is not None:
-        old_date = old.get("machine", {}).get("date")
-        rows = [dict(r, date=r.get("date", old_date)) for r in old["rows"] if r["method"] not in methods] + rows
+        rows = _dated([r for r in old["rows"] if r["method"] not in methods], old.get("machine", {}).get("date")) + rows
     flat = {}
     for method in dict.fromkeys(r["method"] for r in rows):
         per = [r["us_per_particle_step"] for r in rows if r["method"] == method and r.get("dimension") == 2
@@ -971,7 +973,7 @@ def peers(args) -> dict:
             return "taylor_green" if name.startswith("taylor_green") else "dam_break"
 
         for code, entries in old.get("results", {}).items():
-            kept = [dict(r, date=r.get("date", old_date)) for r in entries if case_of(r) not in args.cases]
+            kept = _dated([r for r in entries if case_of(r) not in args.cases], old_date)
             results[code] = kept + results.get(code, [])
     report = {"benchmark": "peers", "machine": machine(), "t_end_dam_break": t_end, "results": results}
     _plot_peers(report, args.out / "bench_peers.png")
