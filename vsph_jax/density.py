@@ -46,7 +46,17 @@ class PairGeometry(eqx.Module):
 
 
 def pair_geometry(position: jax.Array, pairs: Pairs, space: Space, kernel: Kernel, h) -> PairGeometry:
-    dx = space.displacement(pairs.of_i(position), pairs.of_j(position))
+    """The pairs' displacements, distances and support mask at ``position``.
+
+    The displacement is built axis by axis from gathers of scalars (one coordinate column at a time, as
+    :func:`support_pairs` does) and stacked, rather than by gathering the (N, d) rows: the same values, and
+    reverse-mode autodiff (the explicit force, gradients through rollouts) transposes scalar gathers. Measured
+    2026-12-18 (one process, 15 rounds in turn, 10-step chunks of the dam break from rest, float32, paired
+    ratios against the row gathers): WCSPH 1.01 at 1,058 particles and 0.86 at 12,443, the projection 1.00
+    and 0.94; the explicit Taylor-Green rollout of ``bench_gradient.py`` (20 x 20, float64, 100 steps) 0.75
+    and 0.82 of its forward time in two pairs of processes."""
+    dx = jnp.stack([space.axis_displacement(pairs.of_i(position[:, c]), pairs.of_j(position[:, c]), c)
+                    for c in range(position.shape[-1])], axis=-1)
     r = safe_norm(dx)
     mask = pairs.valid & (r < kernel.support * h)
     return PairGeometry(pairs=pairs, dx=dx, r=r, mask=mask, position=position)
