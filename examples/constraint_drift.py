@@ -23,7 +23,8 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 
 
-# all with bilateral walls (the position level has no unilateral contact) and otherwise the scene's options
+# all with bilateral walls, the one contact both levels had when this comparison was made (the position level has
+# unilateral walls too since 2026-12-18), and otherwise the scene's options
 FORMS = (("velocity", {"constraint": "velocity", "wall_contact": "bilateral"}),
          ("position, eq. 20", {"constraint": "position", "position_target": "average", "wall_contact": "bilateral"}),
          ("position, compression", {"constraint": "position", "position_target": "compression",

@@ -48,14 +48,14 @@ def read_csv(name):
     return np.array([[float(v) for v in r.split(",")] for r in rows[1:]])
 
 
-def run(scene_name, method, dx, t_end, frame_interval, dtype):
+def run(scene_name, method, dx, t_end, frame_interval, dtype, overrides=None):
     import jax.numpy as jnp
 
     from vsph_jax import scenes
     from vsph_jax.driver import simulate
 
     scene = scenes.apply_overrides(scenes.preset(scene_name), {"t_end": str(t_end), "frame_interval": str(frame_interval)}
-                                   | ({"dx": str(dx)} if dx else {}))
+                                   | ({"dx": str(dx)} if dx else {}) | (overrides or {}))
     setup = scenes.build(scene, dtype=getattr(jnp, dtype), method=method)
     dx = scene.dx
     times, front, height = [], [], []
@@ -95,7 +95,15 @@ def main(argv=None):
     ap.add_argument("--splishsplash", action="store_true", help="also run SPlisHSPlasH's geometry (4,851 particles)")
     ap.add_argument("--small", action="store_true", help="two coarse resolutions to t = 0.3 s")
     ap.add_argument("--out", type=Path, default=HERE / "results")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="scene field override for every run, as vsph run --set (e.g. constraint=position)")
     args = ap.parse_args(argv)
+    overrides = {}
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            ap.error(f"--set {item!r}: expected KEY=VALUE")
+        overrides[key.strip()] = value.strip()
     if args.small:
         args.dx, args.t_end = [0.2, 0.1], 0.3
     for dx in args.dx:
@@ -104,12 +112,13 @@ def main(argv=None):
     if not args.t_end > 0:
         ap.error(f"--t-end {args.t_end}: expected a positive time")
     g, a = 9.81, 1.0
-    runs = [run("dam_break", args.method, dx, args.t_end, 0.02, args.dtype) for dx in sorted(args.dx, reverse=True)]
+    runs = [run("dam_break", args.method, dx, args.t_end, 0.02, args.dtype, overrides)
+            for dx in sorted(args.dx, reverse=True)]
     mm_front = read_csv("dambreak_martin_moyce_n2_2_a2.25in_tables_front.csv")
     mm_height = read_csv("dambreak_martin_moyce_n2_2_a2.25in_tables_height.csv")
     ko_front = read_csv("dambreak_koshizuka_oka_1996_front.csv")
     finest = runs[-1]
-    report = {"method": args.method, "dtype": args.dtype, "runs": [], "splishsplash": None}
+    report = {"method": args.method, "dtype": args.dtype, "overrides": overrides, "runs": [], "splishsplash": None}
     for r in runs:
         T = np.asarray(r["time"]) * math.sqrt(2 * g / a)
         tau = np.asarray(r["time"]) * math.sqrt(g / a)
@@ -129,7 +138,7 @@ def main(argv=None):
               f"front vs M&M {entry['front_vs_martin_moyce']} height vs M&M {entry['height_vs_martin_moyce']}",
               flush=True)
     if args.splishsplash:
-        r = run("dam_break_splishsplash", args.method, None, min(args.t_end, 0.6), 0.02, args.dtype)
+        r = run("dam_break_splishsplash", args.method, None, min(args.t_end, 0.6), 0.02, args.dtype, overrides)
         ref = SPLISHSPLASH_DFSPH_FRONT
         dev = deviation(r["time"], r["front"], np.asarray(ref["time"]), np.asarray(ref["front"]))
         report["splishsplash"] = {k: r[k] for k in ("particles", "steps", "dt", "wall_time_s")} | {
@@ -161,6 +170,8 @@ def main(argv=None):
                  SPLISHSPLASH_DFSPH_FRONT["front"], "r*", label="SPlisHSPlasH DFSPH (4,851)")
     ax1.set(xlabel="T = t sqrt(2g/a)", ylabel="Z = x_front / a", title="surge front")
     ax2.set(xlabel="tau = t sqrt(g/a)", ylabel="H = h / 2a", title="column height at the back wall")
+    if overrides:
+        fig.suptitle(" ".join(f"{k}={v}" for k, v in overrides.items()), fontsize=9)
     ax1.legend(fontsize=7)
     ax2.legend(fontsize=7)
     fig.tight_layout()

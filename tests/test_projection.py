@@ -196,9 +196,10 @@ def test_hydrostatic_tank_projection(constraint):
     assert y.min() > 0.0
 
 
-def test_position_level_holds_a_tank_at_rest():
+@pytest.mark.parametrize("contact", ["bilateral", "unilateral"])
+def test_position_level_holds_a_tank_at_rest(contact):
     """The position-level form (its default target J^{n+1} = max(J^n, 1)) on the hydrostatic tank, H/dx = 10,
-    float64, bilateral walls, to t = 1 s: no fault, no compression, speed below 1e-2 sqrt(gH), fluid volume drift
+    float64, bilateral walls (and unilateral ones, the open tank's default since 2026-12-18), to t = 1 s: no fault, no compression, speed below 1e-2 sqrt(gH), fluid volume drift
     under 0.5 %, bottom pressure within 3 % of rho g H (measured 0.71-0.81 % at t = 0.5-2 s since the Newton
     residual carries the stabilisation, against 0.3-0.8 % for the velocity level on the same tank; 0.9-2.4 % before,
     when the three iterations stopped short of convergence). Eq. (20) as printed (target "average") fails here
@@ -209,7 +210,7 @@ def test_position_level_holds_a_tank_at_rest():
     result = driver.simulate(setup, method="isph", t_end=1.0, frame_interval=0.5, on_frame=lambda i, f: frames.append(f),
                              on_chunk=history.append,
                              projection_options={"constraint": "position", "position_target": "compression",
-                                                 "wall_contact": "bilateral"})
+                                                 "wall_contact": contact})
     g, H, rho0 = 9.81, 1.0, 1000.0
     last = frames[-1]
     assert float(last["time"]) > 1.0 - 1e-9
@@ -222,6 +223,60 @@ def test_position_level_holds_a_tank_at_rest():
     assert max(h["max_compression"] for h in history) < 1e-3
     vol = result.summary["diagnostics"]
     assert abs(vol["volume_final"] - vol["volume_initial"]) < 0.005 * vol["volume_initial"]
+
+
+@pytest.mark.parametrize("constraint", ["velocity", "position"])
+def test_unilateral_walls_release_the_pulling_walls(constraint):
+    """wall_contact="unilateral" at both constraint levels: 20 steps of the falling column (dam break, dx = a/10,
+    float64, the paper's form otherwise). With bilateral walls some walls pull (measured: 27 / 24 walls, down to
+    -16 / -15 kPa against a largest pressure of 45 / 36 kPa at the velocity / position level); with unilateral
+    ones the released walls hold P = 0 exactly and none pulls by more than 2 % of the largest pressure (measured:
+    3 walls at -467 Pa after the velocity level's single re-solve, none at the position level, whose remaining
+    Newton iterations solve the reduced set). Without the release in the Newton loop the position level's
+    unilateral run equals its bilateral one and this test fails."""
+    scene = dataclasses.replace(scenes.preset("dam_break"), dx=0.1)
+    setup = scenes.build(scene, dtype=jnp.float64, method="isph")
+    system, dt = setup.system, jnp.asarray(setup.dt)
+    search = neighbor_search(system.space, setup.cutoff, setup.skin)
+    wall = ~np.asarray(system.particles.fluid)
+    found = {}
+    for contact in ("bilateral", "unilateral"):
+        init, step = fractional_step(search, **(scene.projection_options | {"constraint": constraint,
+                                                                           "wall_contact": contact}))
+        nbrs = search.allocate(setup.state.position)
+        state, _ = jax.jit(init)(setup.state, nbrs, system, dt)
+        state, nbrs, stats = driver.chunk_function(step, 20)(state, nbrs, system, dt)
+        assert not bool(jnp.any(stats.solver_failed)) and not bool(jnp.any(stats.overflow))
+        p = np.asarray(state.pressure_half)
+        found[contact] = (p[wall].min() / p.max(), int((p[wall] == 0).sum()))
+    (pull_b, zero_b), (pull_u, zero_u) = found["bilateral"], found["unilateral"]
+    assert pull_b < -0.1  # the walls pull when they may
+    assert pull_u > -0.02 and zero_u > zero_b + 10  # released: P = 0 on the walls that pulled
+
+
+def test_position_level_dam_break_gets_through_the_far_wall_impact():
+    """The position level with the open tank's unilateral walls runs the dam break (dx = a/20, float32, the
+    default dt) to t = 1 s, through the surge's impact on the far wall (t ~ 0.8-0.9 s), where the paper's velocity
+    level stops on density (16 % at this resolution, README). Measured 2026-12-18: 400 steps, largest
+    compression 1.15 %, the run-up on the far wall 0.44 m high at t = 1 s; also at a/10, a/30 and SPlisHSPlasH's geometry (README)."""
+    scene = scenes.apply_overrides(scenes.preset("dam_break"), {"constraint": "position", "dx": "0.05"})
+    assert scene.projection_options["wall_contact"] == "unilateral"
+    setup = scenes.build(scene, method="isph")
+    frames, history = [], []
+    driver.simulate(setup, method="isph", t_end=1.0, frame_interval=0.25, on_frame=lambda i, f: frames.append(f),
+                    on_chunk=history.append)
+    assert float(frames[-1]["time"]) > 1.0 - 1e-4  # float32 time
+    assert max(h["max_compression"] for h in history) < 0.03
+    fluid = frames[-1]["kind"] == FLUID
+    x = frames[-1]["position"][fluid]
+    run_up = x[x[:, 0] > 4.5, 1]  # the fluid at the far wall (x = 5a) has climbed it
+    assert run_up.size > 0 and run_up.max() > 0.3  # measured 0.44 m at t = 1 s
+
+
+def test_unilateral_position_level_needs_a_second_newton_iteration():
+    search = neighbor_search(make_space([0.0, 0.0], [1.0, 1.0], [False, False], margin=0.5), 0.2, 0.05)
+    with pytest.raises(ValueError, match=r"newton_iterations=1.*unilateral"):
+        fractional_step(search, constraint="position", wall_contact="unilateral", newton_iterations=1)
 
 
 def test_dam_break_stable_at_ten_times_explicit_dt():
@@ -256,9 +311,7 @@ def test_step_on_support_pairs_equals_step_on_whole_list(options):
     start = dataclasses.replace(start, velocity=start.velocity + 0.02 * scene.dx / float(dt) * jnp.asarray(kick))
     search = neighbor_search(system.space, setup.cutoff, setup.skin)
     nbrs = search.allocate(start.position)
-    base = scene.projection_options | {"constraint": constraint}
-    if constraint == "position":
-        base.pop("wall_contact", None)
+    base = scene.projection_options | {"constraint": constraint}  # the scene's walls: unilateral
     runs = []
     for compact in (False, True):
         init, step = fractional_step(search, **(base | {"compact_pairs": compact}))

@@ -247,9 +247,11 @@ def test_fluid_wall_overlap_search_equals_all_pairs():
             assert found is None
 
 
-def test_constraint_field_reaches_the_projection_and_needs_bilateral_walls():
+def test_constraint_field_reaches_the_projection_with_either_wall_contact():
     """Scene.constraint: "position" adds the position level to the projection's options (the default adds
-    nothing, so the default's recorded options stay); with unilateral walls it is refused, naming the field."""
+    nothing, so the default's recorded options stay), with the scene's wall contact: unilateral in an open tank
+    (refused until 2026-12-18, when the position level gained its release of pulling walls), bilateral when
+    asked; a bad value is refused, naming the field."""
     tgv = scenes.preset("taylor_green")
     assert "constraint" not in tgv.projection_options
     assert scenes.apply_overrides(tgv, {"constraint": "position"}).projection_options["constraint"] == "position"
@@ -257,8 +259,8 @@ def test_constraint_field_reaches_the_projection_and_needs_bilateral_walls():
         scenes.apply_overrides(tgv, {"constraint": "sideways"})
     dam = scenes.preset("dam_break")
     assert dam.contact == "unilateral"
-    with pytest.raises(scenes.SceneError, match=r"constraint.*bilateral"):
-        scenes.apply_overrides(dam, {"constraint": "position"})
+    open_tank = scenes.apply_overrides(dam, {"constraint": "position"}).projection_options
+    assert open_tank["constraint"] == "position" and open_tank["wall_contact"] == "unilateral"
     both = scenes.apply_overrides(dam, {"constraint": "position", "wall_contact": "bilateral"})
     assert both.projection_options["constraint"] == "position" and both.projection_options["wall_contact"] == "bilateral"
 

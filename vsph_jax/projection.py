@@ -110,6 +110,21 @@ break at dx = a/10, float64: 5.8e-4, 3.0e-4, 2.1e-4, ... 8.7e-5 after eight); wi
   adds is the :math:`O(\Delta t^2)` density change of the step, removed where it compresses. Measured
   (float64, bilateral walls, ``examples/constraint_drift.py``): README, Validation.
 
+Unilateral walls at the position level (``wall_contact="unilateral"``, the open tank's default since
+2026-12-18). A wall may push but not pull: :math:`P \ge 0` on wall unknowns, with :math:`P = 0` where the
+fluid leaves the wall. As at the velocity level the contact set is found by one release: the first Newton
+iterate is solved with every wall constrained, the wall unknowns whose :math:`P^{n+1/2} = P^{n-1/2} + \Delta P`
+came out negative lose their constraint (their :math:`\Delta P` set to the Dirichlet value
+:math:`-P^{n-1/2}`), and the remaining iterations are Newton's for the reduced set: F restricted to its
+rows, evaluated at the :math:`x_{n+1}` that the whole :math:`\Delta P` (released walls at P = 0) gives, so
+the iterations converge to the reduced set's solution as before (at least two iterations are needed: a
+release after the last one would leave the fluid beside the released walls unsolved). Unlike the velocity
+level, whose re-solve starts again from the Dirichlet values, the later iterations start from the first
+iterate. Measured (20 steps of the falling column, dx = a/10, float64): bilateral walls pull down to -15 kPa
+at 24 walls (largest pressure 36 kPa), unilateral ones not at all (``tests/test_projection.py``); on
+SPlisHSPlasH's dam break it reaches t = 1 s through the far-wall impact at the default dt, where the paper's
+velocity level stops (README, Validation).
+
 References:
     Kulasegaram & Bonet, sections 4-5, eqs. (16)-(20), (23)-(42); Cummins & Rudman (1999) and
     Shao & Lo (2003) for projection SPH.
@@ -434,8 +449,8 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
         solver: the pressure solve (default :func:`default_solver`: Jacobi CG at relative
             tolerance 1e-6 in float64, 1e-3 in float32); a test swaps in :class:`DenseSolve`.
         constraint: ``"velocity"`` (eqs. 36-41, the paper) or ``"position"`` (a condition on
-            :math:`J(x_{n+1})` by Newton iterations: ``position_target``; bilateral walls only).
-        newton_iterations: for ``"position"``.
+            :math:`J(x_{n+1})` by Newton iterations: ``position_target``).
+        newton_iterations: for ``"position"`` (at least 2 with unilateral walls).
         position_target: for ``"position"``: ``"compression"`` (:math:`J^{n+1} = \max(J^n, 1)`) or
             ``"average"`` (eq. 20 as printed, :math:`J^{n+1} + J^n = 2`; it does not converge here): see the
             module docstring.
@@ -447,7 +462,8 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
         stabilization: weight ``gamma`` of a compact pressure Laplacian L added to A (its
             diagonal is ``gamma`` times A's mean diagonal); 0 is the paper's system. See below.
         wall_contact: ``"bilateral"`` (walls push and pull) or ``"unilateral"`` (a wall unknown
-            whose :math:`P^{n+1/2}` comes out negative is released and the system solved again).
+            whose :math:`P^{n+1/2}` comes out negative is released and the system solved again; at the
+            position level after the first Newton iteration, the later ones solving the reduced set).
         density_feedback: ``beta`` of the density-error term (see below); 0 is the paper's.
         feedback_compression_only: the density-error term acts on compression only,
             :math:`\max(\rho - \rho_0, 0)` (see below).
@@ -546,8 +562,9 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
         raise ValueError(f"wall_contact={wall_contact!r}; allowed: 'bilateral', 'unilateral'")
     if position_target not in ("compression", "average"):
         raise ValueError(f"position_target={position_target!r}; allowed: 'compression', 'average'")
-    if wall_contact == "unilateral" and constraint != "velocity":
-        raise ValueError("wall_contact='unilateral' needs constraint='velocity'")
+    if wall_contact == "unilateral" and constraint == "position" and newton_iterations < 2:
+        raise ValueError(f"newton_iterations={newton_iterations!r} with wall_contact='unilateral'; the position level "
+                         f"releases pulling walls after its first iteration and needs at least 2")
     if not density_feedback >= 0.0:
         raise ValueError(f"density_feedback={density_feedback!r}; expected a number >= 0")
     if not 0.0 <= theta <= 1.0:
@@ -696,7 +713,7 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
             to_rate = particles.mass / (rho0 * dt)
             dp = known
             info = None
-            for _ in range(newton_iterations):
+            for iteration in range(newton_iterations):
                 v_new = jnp.where(fluid, v_tilde + 0.5 * dt * ps.pressure_acceleration(ps.expand(dp)), v)
                 x_new = system.space.shift(x, dt * jnp.where(fluid, v_new, 0.0))  # walls stay put (a lid is a belt)
                 j_new = rho0 / constraint_density(x_new, system, pairs_reach, x_new)
@@ -710,6 +727,15 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
                          + ps.compliance * (ps.expand(p_old) + dp))
                 delta, info = solve(-resid)
                 dp = dp + delta
+                if wall_contact == "unilateral" and iteration == 0:
+                    # as at the velocity level: wall unknowns whose P^{n+1/2} came out negative after the first
+                    # Newton step lose their constraint (P = 0 there: the Dirichlet value -P^{n-1/2} in dP) and the
+                    # remaining iterations solve the reduced set; the residual of every later iterate is then
+                    # that of the reduced set, at the x_{n+1} its dP gives (module docstring)
+                    release = ps.constrained & ~particles.fluid & (p_old + dp < 0)
+                    ps = eqx.tree_at(lambda s: s.constrained, ps, ps.constrained & ~release)
+                    known, no_dirichlet, solve = solver_for(ps)
+                    dp = jnp.where(release, known, dp)
         dp = ps.expand(dp)
         # fix the free constant of pressure where nothing else does (periodic, no free surface)
         vol = particles.mass / ps.rho

@@ -50,7 +50,7 @@ WALL_CONTACT = ("auto", "bilateral", "unilateral")
 PROJECTION_FORMS = {"central": {},
                     "standard": {"theta": 0.0, "incremental": False, "density_feedback": 1.0}}
 # the projection's constraint (fractional_step(constraint=...)): the paper's velocity level, or the position level
-# (Newton iterations on J(x_{n+1}); bilateral walls only)
+# (Newton iterations on J(x_{n+1}))
 CONSTRAINTS = ("velocity", "position")
 VELOCITY_FIELDS = ("zero", "taylor_green")
 H_FACTOR_RANGE = (1.0, 2.0)  # h/dx allowed for both kernels (support 2h)
@@ -203,9 +203,6 @@ def _validate(s: Scene):
     for fname, allowed in choices.items():
         if getattr(s, fname) not in allowed:
             _fail(n, fname, getattr(s, fname), f"allowed: {allowed}")
-    if s.constraint == "position" and s.contact == "unilateral":
-        _fail(n, "constraint", s.constraint, f"the position level needs bilateral walls; this scene's wall contact is "
-              f"unilateral (wall_contact={s.wall_contact!r} with walls={s.walls!r}): set wall_contact = 'bilateral'")
     for fname in ("gravity", "lid_velocity"):
         v = getattr(s, fname)
         if v is not None and (not isinstance(v, tuple) or len(v) != s.dim or not all(_finite_number(x) for x in v)):
