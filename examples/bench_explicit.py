@@ -90,6 +90,8 @@ def main():
     ap.add_argument("--one", nargs=4, metavar=("N_SIDE", "FORMAT", "STEPS", "REPEATS"), help=argparse.SUPPRESS)
     ap.add_argument("--out", default=str(HERE / "results" / "bench_explicit.json"))
     args = ap.parse_args()
+    from vsph_jax.hostmemory import keep_freed_memory
+    keep_freed_memory()  # XLA's freed host buffers kept for reuse, before the first computation
     if args.one:
         n_side, fmt, steps, repeats = args.one
         print(json.dumps(measure(int(n_side), fmt, int(steps), int(repeats))))

@@ -69,6 +69,8 @@ def main(argv=None):
                         "running), CG tol 1e-8, default adjoint only")
     p.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results")
     args = p.parse_args(argv)
+    from vsph_jax.hostmemory import keep_freed_memory
+    keep_freed_memory()  # XLA's freed host buffers kept for reuse, before the first computation
     side = args.side or (10 if args.small else 20)
     steps = args.steps or ([20, 40, 80] if args.small else [50, 100, 200, 400])
     scene = dataclasses.replace(scenes.preset("taylor_green"), dx=1.0 / side)

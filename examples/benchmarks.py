@@ -445,6 +445,9 @@ def _measure_throughput(method: str, n: int, dim: int, steps: int, repeats: int,
     """Step time at the start of a dam break (from rest, after the starting pressure)."""
     import resource
 
+    from vsph_jax.hostmemory import keep_freed_memory
+
+    keep_freed_memory()  # as the vsph command does (its own process: before the first computation)
     import jax
     import jax.numpy as jnp
 
@@ -509,7 +512,8 @@ def _measure_throughput(method: str, n: int, dim: int, steps: int, repeats: int,
 def _first_step_time() -> dict:
     """Seconds from a fresh process's start to the end of the first chunk of the default scene."""
     code = ("import time; t0 = time.time()\n"
-            "from vsph_jax import scenes, driver\n"
+            "from vsph_jax import scenes, driver, hostmemory\n"
+            "hostmemory.keep_freed_memory()\n"
             "t1 = time.time()\n"
             "s = scenes.build(scenes.preset('dam_break'))\n"
             "r = driver.simulate(s, method='wcsph', t_end=s.dt * 10, frame_interval=None)\n"
@@ -1042,6 +1046,8 @@ def main(argv=None):
                                                                  "runs in OUT/bench_chart.json")
     ap.add_argument("--out", type=Path, default=RESULTS)
     args = ap.parse_args(argv)
+    from vsph_jax.hostmemory import keep_freed_memory
+    keep_freed_memory()  # XLA's freed host buffers kept for reuse, before the first computation
     args.out.mkdir(parents=True, exist_ok=True)
     todo = ("chart", "stability", "throughput", "profile", "peers") if args.what == "all" else (args.what,)
     for what in todo:

@@ -45,6 +45,8 @@ def main(argv=None) -> int:
     p.add_argument("--small", action="store_true")
     p.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results")
     args = p.parse_args(argv)
+    from vsph_jax.hostmemory import keep_freed_memory
+    keep_freed_memory()  # XLA's freed host buffers kept for reuse, before the first computation
     dx = 0.04 if args.small else 0.02
     if args.tolerance is None:
         args.tolerance = 0.25 * dx

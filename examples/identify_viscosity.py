@@ -66,6 +66,8 @@ def parse(argv):
 
 def main(argv=None) -> int:
     args = parse(argv)
+    from vsph_jax.hostmemory import keep_freed_memory
+    keep_freed_memory()  # XLA's freed host buffers kept for reuse, before the first computation
     n_side, t_end, n_obs = (10, 0.3, 6) if args.small else (20, 0.6, 12)
     scene = dataclasses.replace(scenes.preset("taylor_green"), dx=1.0 / n_side, viscosity=args.true)
     setup = scenes.build(scene, dtype=jnp.float64, method=args.method)

@@ -68,6 +68,8 @@ def main(argv=None):
     ap.add_argument("--n", type=int, default=20)
     ap.add_argument("--small", action="store_true")
     args = ap.parse_args(argv)
+    from vsph_jax.hostmemory import keep_freed_memory
+    keep_freed_memory()  # XLA's freed host buffers kept for reuse, before the first computation
     n, times = (12, [0.05, 0.1]) if args.small else (args.n, [0.05, 0.1, 0.13, 0.16])
     stretches = [1.0, 1.25, 1.5, 2.0, 2.7]
     print("stretched lattice rho/rho0 - 1 for s =", stretches)

@@ -63,6 +63,8 @@ def main(argv=None):
                     help="scene override as for `vsph run --set` (e.g. projection=standard); repeatable")
     ap.add_argument("--out", type=Path, default=HERE / "results")
     args = ap.parse_args(argv)
+    from vsph_jax.hostmemory import keep_freed_memory
+    keep_freed_memory()  # XLA's freed host buffers kept for reuse, before the first computation
     import jax.numpy as jnp
 
     from vsph_jax import scenes

@@ -98,6 +98,8 @@ def main(argv=None):
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="scene field override for every run, as vsph run --set (e.g. constraint=position)")
     args = ap.parse_args(argv)
+    from vsph_jax.hostmemory import keep_freed_memory
+    keep_freed_memory()  # XLA's freed host buffers kept for reuse, before the first computation
     overrides = {}
     for item in args.set:
         key, sep, value = item.partition("=")

@@ -63,6 +63,8 @@ def main(argv=None):
     ap.add_argument("--small", action="store_true", help="10 particles across, to tau = 0.1")
     ap.add_argument("--out", type=Path, default=HERE / "results")
     args = ap.parse_args(argv)
+    from vsph_jax.hostmemory import keep_freed_memory
+    keep_freed_memory()  # XLA's freed host buffers kept for reuse, before the first computation
     import jax
 
     if args.dtype == "float64":

@@ -58,6 +58,8 @@ def main(argv=None):
                     help="scene override, e.g. --set shifting=0.1 --set perturbation=0.001 --set projection=standard")
     ap.add_argument("--out", type=Path, default=HERE / "results")
     args = ap.parse_args(argv)
+    from vsph_jax.hostmemory import keep_freed_memory
+    keep_freed_memory()  # XLA's freed host buffers kept for reuse, before the first computation
     if args.small:
         args.n, args.t_end = [20], 0.2
     if any(n < 4 for n in args.n) or not args.t_end > 0:

@@ -20,7 +20,11 @@ if _OWN_CACHE:
 os.environ["JAX_COMPILATION_CACHE_DIR"] = os.environ["VSPH_TEST_XLA_CACHE"]
 os.environ["VSPH_COMPILATION_CACHE"] = os.environ["VSPH_TEST_XLA_CACHE"]  # the CLI's own setting (test_cli: a tmp one)
 
-import jax
+from vsph_jax.hostmemory import keep_freed_memory  # noqa: E402
+
+keep_freed_memory()  # as the vsph command and the scripts do: before the first computation of each worker
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")

@@ -108,6 +108,9 @@ def main(argv=None) -> int:
     if args.command is None:
         _parser().print_help()
         return 0
+    from .hostmemory import keep_freed_memory
+
+    keep_freed_memory()  # XLA's freed host buffers kept for reuse (vsph_jax.hostmemory): before any computation
     try:
         if args.command == "list":
             return _list()
