@@ -441,8 +441,10 @@ class _Counter:
     calls = 0
 
 
-def _measure_throughput(method: str, n: int, dim: int, steps: int, repeats: int, dtype: str) -> dict:
-    """Step time at the start of a dam break (from rest, after the starting pressure)."""
+def _measure_throughput(method: str, n: int, dim: int, steps: int, repeats: int, dtype: str,
+                        min_seconds: float = 2.0) -> dict:
+    """Step time at the start of a dam break (from rest, after the starting pressure): the median over samples of
+    one compiled chunk of ``steps`` steps, each from the same starting state, after one untimed call."""
     import resource
 
     from vsph_jax.hostmemory import keep_freed_memory
@@ -474,13 +476,21 @@ def _measure_throughput(method: str, n: int, dim: int, steps: int, repeats: int,
     t0 = time.perf_counter()
     compiled = chunk.lower(state, nbrs, system, dt).compile()
     compile_s = time.perf_counter() - t0
+    # one untimed call first: its one-time costs (the heap's first growth, the worker threads' start) are no
+    # step's. Then every sample runs the same chunk from the same state (the steps the CG count below counts),
+    # for at least min_seconds and repeats samples: at 1,058 particles a 10-step chunk takes a few ms, and three
+    # samples right after compiling read 1.15-1.32 us a particle-step where a process sampling for seconds
+    # read 0.52 (2026-12-18, twentieth session)
     times = []
-    s, nb = state, nbrs
-    for _ in range(repeats):
+    t_start = None
+    while t_start is None or len(times) < repeats or time.perf_counter() - t_start < min_seconds:
         t0 = time.perf_counter()
-        s, nb, stats = compiled(s, nb, system, dt)
+        s, nb, stats = compiled(state, nbrs, system, dt)
         jax.block_until_ready(s.position)
-        times.append(time.perf_counter() - t0)
+        if t_start is None:
+            t_start = time.perf_counter()
+        else:
+            times.append(time.perf_counter() - t0)
         if bool(jnp.any(stats.overflow)):
             raise RuntimeError(f"neighbour list overflowed at N = {setup.n_fluid + setup.n_wall}")
     # VmHWM: this process's peak resident set (ru_maxrss would carry the parent's peak across exec)
@@ -501,7 +511,8 @@ def _measure_throughput(method: str, n: int, dim: int, steps: int, repeats: int,
     n_total = setup.n_fluid + setup.n_wall
     step_s = float(np.median(times)) / steps
     return {"method": method, "dimension": dim, "particles": n_total, "fluid": setup.n_fluid, "dtype": dtype,
-            "steps_per_sample": steps, "samples": repeats, "step_ms_median": 1e3 * step_s,
+            "steps_per_sample": steps, "samples": len(times), "sampled_s": float(np.sum(times)),
+            "step_ms_median": 1e3 * step_s,
             "particle_steps_per_s": n_total / step_s, "us_per_particle_step": 1e6 * step_s / n_total,
             "cg_iterations_per_step": cg, "compile_s": compile_s, "neighbor_allocate_s": allocate_s,
             "peak_rss_mb": peak, "xla_arguments_and_temporaries_mb": xla_mb,
@@ -535,10 +546,10 @@ def throughput(args) -> dict:
     sweeps, the sweeps' own values beside it."""
     if args.small:
         sizes = {"wcsph": [10, 14], "isph": [10, 14]}
-        three_d, steps, repeats = 5, 3, 2
+        three_d, steps, repeats, min_seconds = 5, 3, 2, 0.0
     else:
         sizes = {"wcsph": [16, 32, 71, 160, 316], "isph": [16, 32, 71, 160, 316]}
-        three_d, steps, repeats = 20, 10, 3
+        three_d, steps, repeats, min_seconds = 20, 10, 3, 2.0
     sweeps = args.sweeps if args.sweeps is not None else (1 if args.small else 3)
     runs = {}
     for sweep in range(sweeps):
@@ -548,7 +559,7 @@ def throughput(args) -> dict:
                 steps_here = steps if res < 200 else max(2, steps // 3)
                 code = (f"import json, sys; sys.path.insert(0, {str(HERE)!r}); import benchmarks as b; "
                         f"print('ROW', json.dumps(b._measure_throughput({method!r}, {res}, {dim}, {steps_here}, "
-                        f"{repeats}, {args.dtype!r})))")
+                        f"{repeats}, {args.dtype!r}, {min_seconds})))")
                 try:
                     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=400)
                     line = [x for x in proc.stdout.splitlines() if x.startswith("ROW ")]
