@@ -110,8 +110,8 @@ break at dx = a/10, float64: 5.8e-4, 3.0e-4, 2.1e-4, ... 8.7e-5 after eight); wi
   adds is the :math:`O(\Delta t^2)` density change of the step, removed where it compresses. Measured
   (float64, bilateral walls, ``examples/constraint_drift.py``): README, Validation.
 
-Unilateral walls at the position level (``wall_contact="unilateral"``, the open tank's default since
-2026-12-18). A wall may push but not pull: :math:`P \ge 0` on wall unknowns, with :math:`P = 0` where the
+Unilateral walls at the position level (``wall_contact="unilateral"``, what a scene's ``"auto"`` gives in an
+open tank; since 2026-12-18). A wall may push but not pull: :math:`P \ge 0` on wall unknowns, with :math:`P = 0` where the
 fluid leaves the wall. As at the velocity level the contact set is found by one release: the first Newton
 iterate is solved with every wall constrained, the wall unknowns whose :math:`P^{n+1/2} = P^{n-1/2} + \Delta P`
 came out negative lose their constraint (their :math:`\Delta P` set to the Dirichlet value
