@@ -10,6 +10,8 @@ from pathlib import Path
 ROOT = Path.cwd().parent if Path.cwd().name == "notebooks" else Path.cwd()
 sys.path.insert(0, str(ROOT)); sys.path.insert(0, str(ROOT / "examples"))
 SMALL = os.environ.get("VSPH_NOTEBOOK_SMALL", "0") == "1"   # the test suite runs the small size
+from vsph_jax.hostmemory import keep_freed_memory
+keep_freed_memory()  # glibc keeps XLA's freed buffers for reuse (vsph_jax/hostmemory.py): before the first computation
 import jax
 jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp, numpy as np, matplotlib.pyplot as plt, optax
