@@ -481,18 +481,19 @@ def _measure_throughput(method: str, n: int, dim: int, steps: int, repeats: int,
     # for at least min_seconds and repeats samples: at 1,058 particles a 10-step chunk takes a few ms, and three
     # samples right after compiling read 1.15-1.32 us a particle-step where a process sampling for seconds
     # read 0.52 (2026-12-18, twentieth session)
-    times = []
-    t_start = None
-    while t_start is None or len(times) < repeats or time.perf_counter() - t_start < min_seconds:
+    def sample():
         t0 = time.perf_counter()
-        s, nb, stats = compiled(state, nbrs, system, dt)
+        s, _, stats = compiled(state, nbrs, system, dt)
         jax.block_until_ready(s.position)
-        if t_start is None:
-            t_start = time.perf_counter()
-        else:
-            times.append(time.perf_counter() - t0)
+        elapsed = time.perf_counter() - t0
         if bool(jnp.any(stats.overflow)):
             raise RuntimeError(f"neighbour list overflowed at N = {setup.n_fluid + setup.n_wall}")
+        return elapsed
+
+    sample()
+    times, t_start = [], time.perf_counter()
+    while len(times) < repeats or time.perf_counter() - t_start < min_seconds:
+        times.append(sample())
     # VmHWM: this process's peak resident set (ru_maxrss would carry the parent's peak across exec)
     status = Path("/proc/self/status")
     hwm = [ln for ln in status.read_text().splitlines() if ln.startswith("VmHWM:")] if status.exists() else []

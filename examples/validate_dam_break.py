@@ -100,12 +100,12 @@ def main(argv=None):
     args = ap.parse_args(argv)
     from vsph_jax.hostmemory import keep_freed_memory
     keep_freed_memory()  # XLA's freed host buffers kept for reuse, before the first computation
-    overrides = {}
-    for item in args.set:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            ap.error(f"--set {item!r}: expected KEY=VALUE")
-        overrides[key.strip()] = value.strip()
+    from vsph_jax.scenes import parse_overrides
+
+    try:
+        overrides = parse_overrides(args.set)
+    except ValueError as err:
+        ap.error(str(err))
     if args.small:
         args.dx, args.t_end = [0.2, 0.1], 0.3
     for dx in args.dx:

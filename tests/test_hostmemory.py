@@ -51,4 +51,4 @@ def test_freed_buffers_are_kept_and_not_faulted_in_again():
 def test_keep_freed_memory_is_idempotent():
     first = hostmemory.keep_freed_memory()
     assert hostmemory.keep_freed_memory() is first
-    assert first == sys.platform.startswith("linux") or not first
+    assert sys.platform.startswith("linux") or not first  # glibc's mallopt only

@@ -690,15 +690,19 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
             y, info = solve(rhs, guess=jnp.where(ps.constrained, state.pressure_half, 0.0))
             return y + known, info, no_dirichlet
 
+        def release_pulling_walls(ps, dp):
+            """Unilateral walls: a wall may push but not pull. Wall unknowns whose P^{n+1/2} = P^{n-1/2} + dP
+            came out negative lose their constraint (P = 0 there, the fluid may leave the wall); returns them
+            and the reduced system. The mask is discrete, so gradients treat it as a constant."""
+            release = ps.constrained & ~particles.fluid & (p_old + dp < 0)
+            return release, eqx.tree_at(lambda s: s.constrained, ps, ps.constrained & ~release)
+
         if constraint == "velocity":
             rhs = constraint_rhs()
             dp, info, no_dirichlet = velocity_increment(ps, rhs)
             if wall_contact == "unilateral":
-                # a wall may push but not pull: wall unknowns whose P^{n+1/2} came out negative lose
-                # their constraint (P = 0 there, the fluid may leave the wall) and the system is solved
-                # again; the mask is discrete, so gradients treat it as a constant
-                release = ps.constrained & ~particles.fluid & (p_old + dp < 0)
-                ps_released = eqx.tree_at(lambda s: s.constrained, ps, ps.constrained & ~release)
+                # the released walls' system is solved again (release_pulling_walls)
+                release, ps_released = release_pulling_walls(ps, dp)
                 # the second solve reuses the first one's rhs (the same vector) but not its solution as a
                 # start: from it CG stopped at once (the global residual already met tol, the fluid next to the
                 # released walls was not solved again) and on SPlisHSPlasH's dam break (6,519 particles, float32,
@@ -728,12 +732,11 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
                 delta, info = solve(-resid)
                 dp = dp + delta
                 if wall_contact == "unilateral" and iteration == 0:
-                    # as at the velocity level: wall unknowns whose P^{n+1/2} came out negative after the first
-                    # Newton step lose their constraint (P = 0 there: the Dirichlet value -P^{n-1/2} in dP) and the
-                    # remaining iterations solve the reduced set; the residual of every later iterate is then
-                    # that of the reduced set, at the x_{n+1} its dP gives (module docstring)
-                    release = ps.constrained & ~particles.fluid & (p_old + dp < 0)
-                    ps = eqx.tree_at(lambda s: s.constrained, ps, ps.constrained & ~release)
+                    # as at the velocity level (release_pulling_walls), after the first Newton step: P = 0 on the
+                    # released walls (the Dirichlet value -P^{n-1/2} in dP) and the remaining iterations solve the
+                    # reduced set; every later iterate's residual is then that of the reduced set, at the x_{n+1}
+                    # its dP gives (module docstring)
+                    release, ps = release_pulling_walls(ps, dp)
                     known, no_dirichlet, solve = solver_for(ps)
                     dp = jnp.where(release, known, dp)
         dp = ps.expand(dp)
