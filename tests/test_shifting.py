@@ -1,6 +1,7 @@
 """Particle shifting (vsph_jax.shifting): fixed point, direction, velocity correction, opt-in."""
 import dataclasses
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -12,9 +13,9 @@ from vsph_jax.neighbors import neighbor_search, pairs_of
 from vsph_jax.shifting import ParticleShifting
 
 
-def _setup(dtype, **changes):
+def _setup(dtype, method="wcsph", **changes):
     scene = dataclasses.replace(scenes.preset("taylor_green"), dx=1 / 12, **changes)
-    setup = scenes.build(scene, dtype=dtype)
+    setup = scenes.build(scene, dtype=dtype, method=method)
     search = neighbor_search(setup.system.space, setup.cutoff, setup.skin)
     nbrs = search.allocate(setup.state.position)
     return setup, search, nbrs
@@ -77,3 +78,46 @@ def test_scene_options_validate():
     for method in ("wcsph", "isph"):  # both steps apply it (vsph_jax.explicit, vsph_jax.projection)
         setup = scenes.build(dataclasses.replace(scenes.preset("taylor_green"), dx=1 / 12, shifting=0.1), method=method)
         assert isinstance(setup.system.model.shifting, ParticleShifting)
+
+
+@pytest.mark.parametrize("method", ["wcsph", "isph"])
+def test_speed_scale_equals_the_step_scale_at_the_matching_coefficient(method):
+    """D = A' h U dt (``scale="speed"``) moves the particles exactly as D = A h^2 with A = A' U dt / h, in a
+    whole step of either method (the step passes its dt to the shift), and differs at another dt."""
+    setup, search, nbrs = _setup(jnp.float64, method, perturbation=0.2, projection="standard")
+    scene, dt = setup.scene, setup.dt
+    from vsph_jax import driver
+    init, step = driver.make_step(method, search, scene.projection_options)
+    step = jax.jit(step)
+    state = setup.state if init is None else jax.jit(init)(setup.state, nbrs, setup.system, dt)[0]  # no shift
+    u, a_speed = 2.0, 0.7
+
+    def run(shifting, dt):
+        system = dataclasses.replace(setup.system, model=dataclasses.replace(setup.system.model, shifting=shifting))
+        return step(state, nbrs, system, dt)[0].position
+
+    speed = ParticleShifting(coefficient=jnp.asarray(a_speed), scale="speed", speed=jnp.asarray(u))
+    by_step = ParticleShifting(coefficient=jnp.asarray(a_speed * u * dt / scene.h))
+    x_speed, x_step = run(speed, dt), run(by_step, dt)
+    x0, pairs = setup.state.position, pairs_of(nbrs)
+    dr = by_step.displacement(x0, density(x0, setup.system, pairs), setup.system, pairs)
+    assert float(jnp.max(jnp.abs(dr))) > 1e-3 * scene.dx  # the shift acts
+    np.testing.assert_allclose(np.asarray(x_speed), np.asarray(x_step), atol=1e-13)
+    # at half the step the speed scale shifts half as far, the step scale as far: the steps differ
+    half = 0.5 * dt
+    assert float(jnp.max(jnp.abs(run(speed, half) - run(by_step, half)))) > 1e-4 * scene.dx
+
+
+def test_speed_scale_validates():
+    with pytest.raises(ValueError, match="scale='fast'"):
+        ParticleShifting(coefficient=0.1, scale="fast")
+    with pytest.raises(ValueError, match="needs speed"):
+        ParticleShifting(coefficient=0.1, scale="speed")
+    with pytest.raises(ValueError, match="speed=-1.0"):
+        ParticleShifting(coefficient=0.1, scale="speed", speed=-1.0)
+    with pytest.raises(scenes.SceneError, match="shifting_scale"):
+        dataclasses.replace(scenes.preset("taylor_green"), shifting_scale="fast")
+    setup = scenes.build(dataclasses.replace(scenes.preset("taylor_green"), dx=1 / 12, shifting=0.5,
+                                             shifting_scale="speed", reference_speed=3.0))
+    shift = setup.system.model.shifting
+    assert shift.scale == "speed" and float(shift.speed) == 3.0

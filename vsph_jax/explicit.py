@@ -171,7 +171,7 @@ def central_difference(neighbor: NeighborSearch, adjoint: str = "autodiff"):
         overflow = did_overflow(nbrs)
         shifting = system.model.shifting
         if shifting is not None:  # opt-in, non-variational: see vsph_jax.shifting
-            x, v = shifting(x, v, density(x, system, pairs), system, pairs)
+            x, v = shifting(x, v, density(x, system, pairs), system, pairs, dt)
             nbrs = neighbor.update(x, nbrs)
             pairs = pairs_of(nbrs)
             overflow = overflow | did_overflow(nbrs)

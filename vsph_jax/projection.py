@@ -619,7 +619,7 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
         overflow = did_overflow(nbrs)
         shifting = system.model.shifting
         if shifting is not None:  # opt-in, non-variational: see vsph_jax.shifting (as in the explicit step)
-            x, v = shifting(x, v, density(x, system, pairs), system, pairs)
+            x, v = shifting(x, v, density(x, system, pairs), system, pairs, dt)
             nbrs = neighbor.update(x, nbrs)
             pairs = pairs_of(nbrs)
             overflow = overflow | did_overflow(nbrs)

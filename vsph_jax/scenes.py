@@ -36,6 +36,7 @@ from .lagrangian import ArtificialViscosity, Model, MorrisViscosity, QuadraticEn
 from .neighbors import make_space
 from .particles import FLUID, WALL, Particles, State
 from .projection import STABILIZATION
+from .shifting import SCALES as SHIFT_SCALES
 from .shifting import ParticleShifting
 
 __all__ = ["Scene", "Setup", "SceneError", "PRESETS", "preset", "build", "build_from_particles", "load_toml", "apply_overrides",
@@ -96,6 +97,7 @@ class Scene:
     constraint: str = "velocity"
     pressure_stabilization: float = STABILIZATION
     shifting: float = 0.0
+    shifting_scale: str = "step"
     perturbation: float = 0.0
 
     def __post_init__(self):
@@ -199,7 +201,8 @@ def _validate(s: Scene):
               f"(fewer neighbours than h/dx = 1 gives are too few for the summation density, more than 2 is "
               f"needlessly costly)")
     choices = {"kernel": tuple(sorted(KERNELS)), "equation_of_state": EOS, "walls": WALLS, "wall_contact": WALL_CONTACT,
-               "projection": tuple(PROJECTION_FORMS), "initial_velocity": VELOCITY_FIELDS, "constraint": CONSTRAINTS}
+               "projection": tuple(PROJECTION_FORMS), "initial_velocity": VELOCITY_FIELDS, "constraint": CONSTRAINTS,
+               "shifting_scale": SHIFT_SCALES}
     for fname, allowed in choices.items():
         if getattr(s, fname) not in allowed:
             _fail(n, fname, getattr(s, fname), f"allowed: {allowed}")
@@ -758,7 +761,8 @@ def build_from_particles(scene: Scene, fluid_position, fluid_velocity, wall_posi
     gravity = None if scene.gravity is None else jnp.asarray(scene.gravity, dtype)
     shifting = None
     if scene.shifting > 0:
-        shifting = ParticleShifting(coefficient=jnp.asarray(scene.shifting, dtype))
+        shifting = ParticleShifting(coefficient=jnp.asarray(scene.shifting, dtype), scale=scene.shifting_scale,
+                                    speed=jnp.asarray(scene.reference_speed, dtype))
     model = Model(kernel=kernel, h=jnp.asarray(h, dtype), rest_density=jnp.asarray(scene.rest_density, dtype),
                   volumetric=volumetric, gravity=gravity, dissipation=tuple(dissipation), shifting=shifting)
     representative = np.concatenate([np.arange(n_f), n_f + rep_w]).astype(np.int32)
