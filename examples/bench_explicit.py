@@ -29,11 +29,10 @@ def measure(n_side: int, fmt: str, steps: int, repeats: int) -> dict:
 
     from vsph_jax import driver, scenes
     from vsph_jax.explicit import central_difference
-    from vsph_jax.neighbors import neighbor_search
 
     scene = dataclasses.replace(scenes.preset("taylor_green"), dx=1.0 / n_side)
     setup = scenes.build(scene, dtype=jnp.float32)
-    search = neighbor_search(setup.system.space, setup.cutoff, setup.skin, format=fmt)
+    search = setup.neighbor_search(format=fmt)
     _, step = central_difference(search)
     nbrs = search.allocate(setup.state.position, extra_capacity=8 if fmt == "dense" else 0)
     dt = jnp.asarray(setup.dt, jnp.float32)

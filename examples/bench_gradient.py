@@ -31,7 +31,6 @@ import numpy as np  # noqa: E402
 
 from vsph_jax import inverse, rollout, scenes  # noqa: E402
 from vsph_jax.driver import make_step  # noqa: E402
-from vsph_jax.neighbors import neighbor_search  # noqa: E402
 from vsph_jax.projection import ConjugateGradient  # noqa: E402
 
 
@@ -77,7 +76,7 @@ def main(argv=None):
     if args.method == "isph":
         scene = dataclasses.replace(scene, projection="standard", shifting=0.3, perturbation=0.001, cfl=0.125)
     setup = scenes.build(scene, dtype=jnp.float64, method=args.method)
-    search = neighbor_search(setup.system.space, setup.cutoff, setup.skin, format="dense")
+    search = setup.neighbor_search()
     dt = jnp.asarray(setup.dt)
     nbrs = search.allocate(setup.state.position, extra_capacity=4)
     lens = inverse.Viscosity()

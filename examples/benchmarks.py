@@ -454,12 +454,11 @@ def _measure_throughput(method: str, n: int, dim: int, steps: int, repeats: int,
     import jax.numpy as jnp
 
     from vsph_jax import driver, scenes
-    from vsph_jax.neighbors import neighbor_search
     name = "dam_break" if dim == 2 else "dam_break_3d"
     scene = scenes.apply_overrides(scenes.preset(name), {"dx": str(1.0 / n)})
     setup = scenes.build(scene, dtype=getattr(jnp, dtype), method=method)
     system = setup.system
-    search = neighbor_search(system.space, setup.cutoff, setup.skin, format=driver.DEFAULT_FORMAT[method])
+    search = setup.neighbor_search(format=driver.DEFAULT_FORMAT[method])
     t0 = time.perf_counter()
     nbrs = search.allocate(setup.state.position)
     allocate_s = time.perf_counter() - t0
@@ -678,7 +677,7 @@ def profile(args) -> dict:
     from vsph_jax import driver, scenes
     from vsph_jax import projection as P
     from vsph_jax.lagrangian import rayleigh_dissipation
-    from vsph_jax.neighbors import neighbor_search, pairs_of
+    from vsph_jax.neighbors import pairs_of
 
     scene = _scene("dam_break_splishsplash", None, 1.0, STANDARD)
     if args.small:
@@ -687,7 +686,7 @@ def profile(args) -> dict:
     system, dt = setup.system, jnp.asarray(setup.dt, getattr(jnp, args.dtype))
     rows = {}
     for fmt in ("dense", "sparse"):
-        search = neighbor_search(system.space, setup.cutoff, setup.skin, format=fmt)
+        search = setup.neighbor_search(format=fmt)
         nbrs = search.allocate(setup.state.position)
         init, step = driver.make_step("isph", search, scene.projection_options)
         state, _ = jax.jit(init)(setup.state, nbrs, system, dt)

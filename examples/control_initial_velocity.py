@@ -27,7 +27,6 @@ import optax  # noqa: E402
 
 from vsph_jax import inverse, rollout  # noqa: E402
 from vsph_jax.driver import reverse_mode_step  # noqa: E402
-from vsph_jax.neighbors import neighbor_search  # noqa: E402
 from vsph_jax.projection import ConjugateGradient  # noqa: E402
 
 from identify_dam_break import tank  # noqa: E402
@@ -54,7 +53,7 @@ def main(argv=None) -> int:
     lo, hi = setup.scene.lower, setup.scene.upper
     if not lo[0] < args.target < hi[0]:
         p.error(f"--target {args.target} must lie inside the tank, {lo[0]} < x < {hi[0]}")
-    search = neighbor_search(setup.system.space, setup.cutoff, setup.skin, format="dense")
+    search = setup.neighbor_search()
     # a tight CG tolerance: the implicit gradient's error grows with it (README.md), and L-BFGS's line
     # search needs a loss and gradient that agree
     options = {"solver": ConjugateGradient(tol=1e-8)} if args.method == "isph" else None

@@ -30,7 +30,6 @@ import optax  # noqa: E402
 
 from vsph_jax import inverse, rollout, scenes  # noqa: E402
 from vsph_jax.driver import reverse_mode_step  # noqa: E402
-from vsph_jax.neighbors import neighbor_search  # noqa: E402
 
 from identify_viscosity import non_negative, positive  # noqa: E402
 
@@ -58,7 +57,7 @@ def main(argv=None) -> int:
 
     dx, t_end, n_obs = (0.04, 0.2, 4) if args.small else (0.02, 0.3, 6)
     setup = tank(dx, args.method)
-    search = neighbor_search(setup.system.space, setup.cutoff, setup.skin, format="dense")
+    search = setup.neighbor_search()
     init_fn, step_fn, gradient = reverse_mode_step(args.method, search)
     per_obs = max(1, int(math.ceil(t_end / n_obs / setup.dt)))
     n_steps = per_obs * n_obs

@@ -29,7 +29,6 @@ import optax  # noqa: E402
 
 from vsph_jax import inverse, rollout, scenes  # noqa: E402
 from vsph_jax.driver import reverse_mode_step  # noqa: E402
-from vsph_jax.neighbors import neighbor_search  # noqa: E402
 
 
 def positive(text):
@@ -71,7 +70,7 @@ def main(argv=None) -> int:
     n_side, t_end, n_obs = (10, 0.3, 6) if args.small else (20, 0.6, 12)
     scene = dataclasses.replace(scenes.preset("taylor_green"), dx=1.0 / n_side, viscosity=args.true)
     setup = scenes.build(scene, dtype=jnp.float64, method=args.method)
-    search = neighbor_search(setup.system.space, setup.cutoff, setup.skin, format="dense")
+    search = setup.neighbor_search()
     init_fn, step_fn, gradient = reverse_mode_step(args.method, search)
     per_obs = max(1, int(math.ceil(t_end / n_obs / setup.dt)))
     n_steps = per_obs * n_obs

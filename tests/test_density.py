@@ -170,6 +170,32 @@ def test_dense_rebuild_equals_jax_md(dim, periodic):
         assert bool(did_overflow(search._fns.update(internal, small)))
 
 
+def test_cell_capacity_is_its_own_multiplier_and_overflows_are_named():
+    """neighbor_search's two head rooms: the cell multiplier sizes the cell list and leaves each particle's slots
+    alone; overflow_reason names which of the two a list ran out of (the driver's warning says which scene field to
+    raise), and neither a valid list nor a bad multiplier passes silently."""
+    from vsph_jax.neighbors import overflow_reason
+
+    pos = jnp.asarray(boundaries.lattice([0.0, 0.0], [1.0, 1.0], 1.0 / 12))
+    space = make_space([0.0, 0.0], [1.0, 1.0], [True, True], margin=0.0)
+    h = 1.3 / 12
+    plain = neighbor_search(space, 2 * h, 0.3 * h).allocate(pos)
+    roomy = neighbor_search(space, 2 * h, 0.3 * h, cell_capacity_multiplier=2.0).allocate(pos)
+    assert roomy.max_occupancy == plain.max_occupancy
+    assert roomy.cell_list_capacity > plain.cell_list_capacity
+    assert not bool(did_overflow(plain)) and overflow_reason(plain) == ""
+    search, internal = neighbor_search(space, 2 * h, 0.3 * h), space.internal(pos)
+    k = int(np.max(np.sum(np.asarray(plain.idx) < pos.shape[0], axis=1)))  # the most pairs a particle has
+    assert plain.max_occupancy > k
+    slots = search._rebuild_dense(internal, dataclasses.replace(plain, idx=plain.idx[:, : k - 2], max_occupancy=k - 2))
+    assert bool(did_overflow(slots)) and overflow_reason(slots).startswith("neighbour slots")
+    cells = search._rebuild_dense(internal, dataclasses.replace(plain, cell_list_capacity=1))
+    assert bool(did_overflow(cells)) and overflow_reason(cells).startswith("cell list")
+    for name in ("capacity_multiplier", "cell_capacity_multiplier"):
+        with pytest.raises(ValueError, match=f"{name}=0.5"):
+            neighbor_search(space, 2 * h, 0.3 * h, **{name: 0.5})
+
+
 @pytest.mark.parametrize("fmt", ["dense", "sparse"])
 def test_support_pairs_keep_exactly_the_pairs_within_2h(fmt):
     """support_pairs: the pairs within the kernel support, each row's in the list's order in its first slots

@@ -139,6 +139,9 @@ def test_overrides_and_unknown_names():
     ({"periodic": (0, 0)}, "periodic"),
     ({"gravity": (0.0, float("nan"))}, "gravity"),
     ({"fluid_blocks": (((-1.0, 0.0), (1.0, 1.0)),)}, r"fluid_blocks\[0\].*inside the domain"),
+    ({"neighbor_capacity": 0.9}, r"neighbor_capacity=0.9.*\[1, 4\]"),
+    ({"cell_capacity": float("nan")}, "cell_capacity=nan"),
+    ({"cell_capacity": 5.0}, r"cell_capacity=5.0.*\[1, 4\]"),
 ])
 def test_more_bad_scene_values_raise_clear_errors(changes, match):
     with pytest.raises(scenes.SceneError, match=match):
@@ -284,3 +287,14 @@ def test_taylor_green_errors_compare_the_staggered_velocity_at_the_step_midpoint
     assert scenes.taylor_green_errors(scene, frame)["l2_error"] < 1e-12
     lagged = scenes.taylor_green_errors(scene, {k: frame[k] for k in frame if k != "dt"})["l2_error"]
     assert 0.5 * np.pi * dt < lagged < 2 * np.pi * dt  # about |grad p|/rho dt/2 over |u|: pi sqrt(2) dt/2
+
+
+def test_setup_neighbor_search_carries_the_scene_capacities():
+    """The presets that strain the lattice get more head room, and Setup.neighbor_search (what the driver and the
+    examples allocate from) passes the scene's two capacities on; an override reaches it."""
+    tg = scenes.preset("taylor_green")
+    assert (tg.neighbor_capacity, tg.cell_capacity) == (scenes.CAPACITY_STRAINED, scenes.CAPACITY_STRAINED)
+    assert scenes.preset("dam_break").neighbor_capacity == 1.25
+    setup = scenes.build(scenes.apply_overrides(tg, {"dx": "0.1", "neighbor_capacity": "1.3"}))
+    search = setup.neighbor_search(format="sparse")
+    assert (search.capacity_multiplier, search.cell_capacity_multiplier, search.format) == (1.3, 1.6, "sparse")

@@ -53,7 +53,7 @@ from .checkpoint import Checkpoint, CheckpointError
 from .diagnostics import DENSITY_TOLERANCE, FAULTS, FaultCheck, reduce_stats
 from .explicit import central_difference
 from .lagrangian import System, density, pressure
-from .neighbors import FORMATS, NeighborSearch, format_of, neighbor_search, pairs_of, restore, snapshot
+from .neighbors import FORMATS, NeighborSearch, format_of, neighbor_search, overflow_reason, pairs_of, restore, snapshot
 from .particles import State
 from .scenes import Setup, scene_to_dict
 
@@ -337,7 +337,9 @@ def simulate(
         config["energy_tolerance"] = float(energy_tolerance)
     if resume is not None:
         resume.check_matches(config)
-    search = neighbor_search(system.space, setup.cutoff, setup.skin, format=neighbor_format)
+    search = neighbor_search(system.space, setup.cutoff, setup.skin, format=neighbor_format,
+                             capacity_multiplier=setup.scene.neighbor_capacity,
+                             cell_capacity_multiplier=setup.scene.cell_capacity)
     if method == "isph":
         from .projection import check_model
 
@@ -466,9 +468,11 @@ def simulate(
             per_particle = capacity if format_of(nb) == "dense" else max(1, capacity // s.position.shape[0])
             grow = tries * max(4, per_particle // 4)
             nb = search.allocate(s.position, extra_capacity=grow)
-            log.warning("neighbour list overflowed in the chunk from step %d (t = %.6g); reallocated "
-                        "(capacity %d -> %d) and redid the chunk", int(s.step), float(s.time), capacity,
-                        int(np.shape(nb.idx)[-1]))
+            log.warning("neighbour list overflowed (%s) in the chunk from step %d (t = %.6g); reallocated "
+                        "(capacity %d -> %d) and redid the chunk, compiled anew (larger scene fields "
+                        "neighbor_capacity, now %g, for the slots, cell_capacity, now %g, for the cell list avoid "
+                        "it)", overflow_reason(new_nb) or "capacity", int(s.step), float(s.time), capacity,
+                        int(np.shape(nb.idx)[-1]), setup.scene.neighbor_capacity, setup.scene.cell_capacity)
 
     def energy_fault(stats):
         if energy_tolerance is None:

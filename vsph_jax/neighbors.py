@@ -341,6 +341,16 @@ def did_overflow(nbrs: NeighborList) -> jax.Array:
     return nbrs.did_buffer_overflow
 
 
+def overflow_reason(nbrs: NeighborList) -> str:
+    """Which capacity a list that overflowed ran out of, in words (host side; "" when none did)."""
+    partition, _ = _jax_md()
+    pec = partition.PartitionErrorCode
+    code = int(np.max(np.asarray(nbrs.error.code)))
+    names = [(pec.NEIGHBOR_LIST_OVERFLOW, f"neighbour slots ({int(nbrs.max_occupancy)} a particle)"),
+             (pec.CELL_LIST_OVERFLOW, f"cell list ({nbrs.cell_list_capacity} a cell)")]
+    return " and ".join(text for bit, text in names if code & int(bit))
+
+
 def snapshot(nbrs: NeighborList) -> dict:
     """The host data that rebuilds ``nbrs`` exactly with :func:`restore` (for checkpoints).
 
@@ -388,6 +398,7 @@ class NeighborSearch(eqx.Module):
     skin: float = eqx.field(static=True)
     format: str = eqx.field(static=True)
     capacity_multiplier: float = eqx.field(static=True)
+    cell_capacity_multiplier: float = eqx.field(static=True)
     cell_list: bool = eqx.field(static=True)  # whether jax-md's cell list is used (decided once, in neighbor_search)
     _fns: object = eqx.field(static=True)
 
@@ -419,7 +430,7 @@ class NeighborSearch(eqx.Module):
         partition, _ = _jax_md()
         n = internal.shape[0]
         cl_fn, filling, occupancy, rebuild = _dense_allocator(self)
-        cell_capacity = int(int(filling(internal)) * self.capacity_multiplier) + extra_capacity
+        cell_capacity = int(int(filling(internal)) * self.cell_capacity_multiplier) + extra_capacity
         candidates = 3 ** internal.shape[1] * cell_capacity
         occupied = int(occupancy(internal, cell_capacity))
         slots = min(int(occupied * self.capacity_multiplier + extra_capacity), candidates, n - 1)
@@ -494,7 +505,7 @@ def _dense_allocator(search: NeighborSearch):
     partition, _ = _jax_md()
     r = search.cutoff + search.skin
     box = np.array(jnp.asarray(search.space.box)).reshape(1, -1)  # as jax-md's cell_list takes it
-    cl_fn = partition.cell_list(jnp.asarray(search.space.box), r, search.capacity_multiplier)
+    cl_fn = partition.cell_list(jnp.asarray(search.space.box), r, search.cell_capacity_multiplier)
 
     def occupancy(p, cell_capacity):
         with jax.numpy_rank_promotion("allow"):  # jax-md relies on implicit rank promotion
@@ -514,6 +525,7 @@ def neighbor_search(
     skin: float,
     format: str = "dense",
     capacity_multiplier: float = 1.25,
+    cell_capacity_multiplier: float | None = None,
 ) -> NeighborSearch:
     """Neighbour lists holding all pairs within ``cutoff + skin``.
 
@@ -525,7 +537,14 @@ def neighbor_search(
         format: ``"dense"`` (N x K index matrix, reductions are gathers and row sums) or
             ``"sparse"`` (pair list, reductions are ``segment_sum`` scatters). Dense is
             the default; see ``examples/bench_explicit.py`` and README.md for the measurement.
-        capacity_multiplier: head room allocated beyond the current occupancy.
+        capacity_multiplier: head room allocated beyond the current occupancy: each particle's
+            slots over the most pairs a particle has at allocation.
+        cell_capacity_multiplier: the cell list's slots over the fullest cell at allocation;
+            default ``capacity_multiplier``. The two run out for different reasons (a strained
+            lattice brings a new shell of neighbours within ``cutoff + skin``, or a new row of
+            particles into a cell) and cost differently: every pair sum runs over the slots, only a
+            rebuild over the cell list. A sparse list is jax-md's, whose one multiplier serves both:
+            it gets the larger of the two.
     """
     if format not in FORMATS:
         raise ValueError(f"neighbor format must be one of {FORMATS}, got format={format!r}")
@@ -533,6 +552,12 @@ def neighbor_search(
         raise ValueError(f"neighbor cutoff must be positive, got cutoff={cutoff!r}")
     if not skin >= 0:
         raise ValueError(f"neighbor skin must be non-negative, got skin={skin!r}")
+    if cell_capacity_multiplier is None:
+        cell_capacity_multiplier = capacity_multiplier
+    for name, value in (("capacity_multiplier", capacity_multiplier),
+                        ("cell_capacity_multiplier", cell_capacity_multiplier)):
+        if not value >= 1:
+            raise ValueError(f"neighbor {name} must be >= 1, got {name}={value!r}")
     partition, _ = _jax_md()
     box = np.asarray(space.box)
     r = cutoff + skin
@@ -544,8 +569,9 @@ def neighbor_search(
         jnp.asarray(box),
         r_cutoff=cutoff,
         dr_threshold=skin,
-        capacity_multiplier=capacity_multiplier,
+        capacity_multiplier=max(capacity_multiplier, cell_capacity_multiplier),
         disable_cell_list=not cell_list,
         format=fmt,
     )
-    return NeighborSearch(space, float(cutoff), float(skin), format, float(capacity_multiplier), cell_list, fns)
+    return NeighborSearch(space, float(cutoff), float(skin), format, float(capacity_multiplier),
+                          float(cell_capacity_multiplier), cell_list, fns)

@@ -33,7 +33,7 @@ from . import boundaries
 from .diagnostics import time_step_limits
 from .kernels import CubicSpline, Kernel, WendlandC2
 from .lagrangian import ArtificialViscosity, Model, MorrisViscosity, QuadraticEnergy, System, TaitEnergy
-from .neighbors import make_space
+from .neighbors import NeighborSearch, make_space, neighbor_search
 from .particles import FLUID, WALL, Particles, State
 from .projection import STABILIZATION
 from .shifting import SCALES as SHIFT_SCALES
@@ -55,6 +55,19 @@ PROJECTION_FORMS = {"central": {},
 CONSTRAINTS = ("velocity", "position")
 VELOCITY_FIELDS = ("zero", "taylor_green")
 H_FACTOR_RANGE = (1.0, 2.0)  # h/dx allowed for both kernels (support 2h)
+
+
+# The neighbour list's slots (neighbor_capacity) and its cell list's (cell_capacity) over the largest count at
+# allocation, in the presets whose flow strains the starting lattice (the Taylor-Green vortex, the lid-driven
+# cavities). On a lattice the count within cutoff + skin is a lattice number and a cell aligned with the cells holds
+# a square of particles; strained, a new shell of neighbours comes within reach, a cell gains a row, and both counts
+# rise by more than jax-md's default 25 %. Measured (2026-12-20, float32): the explicit scheme's slots, 30 for 24
+# neighbours, overflowed at t = 0.1 in the Taylor-Green vortex and at t = 0.17 in the Re = 100 cavity (the driver
+# reallocated 43-44); the projection's Taylor-Green record (wendland_c2, h = 1.85 dx) overflowed its cell list,
+# 31 for 25 a cell, in its first chunk at 50 x 50. Each overflow costs a reallocation and a recompilation of the
+# chunk (the 50 x 50 projection run to t = 2: 28 s as a whole against 16-18 s without). The slots are paid in every
+# pair sum; the cell list only in a rebuild.
+CAPACITY_STRAINED = 1.6
 
 
 class SceneError(ValueError):
@@ -98,6 +111,8 @@ class Scene:
     pressure_stabilization: float = STABILIZATION
     shifting: float = 0.0
     shifting_scale: str = "step"
+    neighbor_capacity: float = 1.25
+    cell_capacity: float = 1.25
     perturbation: float = 0.0
 
     def __post_init__(self):
@@ -189,6 +204,10 @@ def _validate(s: Scene):
         v = getattr(s, fname)
         if not _finite_number(v) or v < 0:
             _fail(n, fname, v, "expected a finite number >= 0")
+    for fname, what in (("neighbor_capacity", "a particle's neighbour slots"), ("cell_capacity", "a cell's slots")):
+        v = getattr(s, fname)
+        if not _finite_number(v) or not 1.0 <= v <= 4.0:
+            _fail(n, fname, v, f"expected a number in [1, 4] ({what} over the largest count at allocation)")
     if not _finite_number(s.pressure_stabilization) or not 0 <= s.pressure_stabilization <= 1:
         _fail(n, "pressure_stabilization", s.pressure_stabilization,
               "expected a number in [0, 1] (the projection's compact-Laplacian weight relative to diag(A))")
@@ -272,6 +291,7 @@ def _presets() -> dict:
             name="taylor_green", dim=2, lower=(0.0, 0.0), upper=(1.0, 1.0), periodic=(True, True), dx=1.0 / 50,
             t_end=2.0, fluid_blocks=(((0.0, 0.0), (1.0, 1.0)),), walls="none", viscosity=0.01,
             reference_speed=1.0, allow_tension=True, initial_velocity="taylor_green", frame_interval=0.1,
+            neighbor_capacity=CAPACITY_STRAINED, cell_capacity=CAPACITY_STRAINED,
             description="Taylor-Green vortex, periodic unit box, U = 1, Re = 100",
         ),
         Scene(
@@ -284,13 +304,13 @@ def _presets() -> dict:
             name="cavity_re100", dim=2, lower=(0.0, 0.0), upper=(1.0, 1.0), periodic=(False, False), dx=1.0 / 50,
             t_end=10.0, fluid_blocks=(((0.0, 0.0), (1.0, 1.0)),), walls="box", viscosity=0.01,
             lid_velocity=(1.0, 0.0), reference_speed=1.0, allow_tension=True, frame_interval=0.5,
-            description="lid-driven cavity, unit box, lid speed 1, Re = 100",
+            neighbor_capacity=CAPACITY_STRAINED, description="lid-driven cavity, unit box, lid speed 1, Re = 100",
         ),
         Scene(
             name="cavity_re1000", dim=2, lower=(0.0, 0.0), upper=(1.0, 1.0), periodic=(False, False), dx=1.0 / 50,
             t_end=30.0, fluid_blocks=(((0.0, 0.0), (1.0, 1.0)),), walls="box", viscosity=0.001,
             lid_velocity=(1.0, 0.0), reference_speed=1.0, allow_tension=True, frame_interval=1.0,
-            description="lid-driven cavity, unit box, lid speed 1, Re = 1000",
+            neighbor_capacity=CAPACITY_STRAINED, description="lid-driven cavity, unit box, lid speed 1, Re = 1000",
         ),
     ]
     return {s.name: s for s in scenes}
@@ -331,7 +351,8 @@ def _coerce(scene: Scene, key: str, value):
         value = _tuplify(value)
     expected = type(current) if current is not None else None
     if key in ("dx", "t_end", "h_factor", "rest_density", "viscosity", "artificial_viscosity",
-               "reference_speed", "sound_speed_factor", "cfl", "dt", "frame_interval", "headroom"):
+               "reference_speed", "sound_speed_factor", "cfl", "dt", "frame_interval", "headroom", "neighbor_capacity",
+               "cell_capacity"):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise SceneError(f"scene key {key}={value!r} has the wrong type; expected a number")
         return float(value)
@@ -437,6 +458,13 @@ class Setup:
     n_fluid: int
     n_wall: int
     extras: dict = field(default_factory=dict)
+
+    def neighbor_search(self, format: str = "dense") -> NeighborSearch:
+        """The scene's neighbour search: pairs within ``cutoff + skin``, with the scene's head room
+        (``neighbor_capacity`` for each particle's slots, ``cell_capacity`` for the cell list)."""
+        return neighbor_search(self.system.space, self.cutoff, self.skin, format=format,
+                               capacity_multiplier=self.scene.neighbor_capacity,
+                               cell_capacity_multiplier=self.scene.cell_capacity)
 
     def wall_bounds(self) -> tuple[np.ndarray, np.ndarray, float]:
         """(lower, upper, top): where a fluid particle has crossed a wall.
