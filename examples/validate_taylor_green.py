@@ -37,13 +37,13 @@ def run(method, n, t_end, dtype, overrides=None):
         rows.append({"time": float(f["time"]), **scenes.taylor_green_errors(scene, f)})
 
     t0 = time.perf_counter()
-    failure = None
+    failure, neighbor = None, None
     try:
-        simulate(setup, method=method, on_frame=on_frame)
+        neighbor = simulate(setup, method=method, on_frame=on_frame).summary["neighbor"]  # capacity, reallocations
     except SimulationError as err:
         failure = {"reason": err.reason, "step": err.step, "time": err.time}
     return {"method": method, "n": n, "particles": setup.n_fluid, "wall_time_s": time.perf_counter() - t0,
-            "failure": failure, "frames": rows,
+            "failure": failure, "neighbor": neighbor, "frames": rows,
             "max_abs_speed_error": max((abs(r["max_speed_error"]) for r in rows), default=None)}
 
 

@@ -544,7 +544,9 @@ def neighbor_search(
             lattice brings a new shell of neighbours within ``cutoff + skin``, or a new row of
             particles into a cell) and cost differently: every pair sum runs over the slots, only a
             rebuild over the cell list. A sparse list is jax-md's, whose one multiplier serves both:
-            it gets the larger of the two.
+            it gets the larger of the two. The cell list's capacity sets the order of each particle's
+            pairs (jax-md's slot assignment; the pairs themselves do not change), so it changes sums by
+            round-off; the slot count does not (measured, README "Validation", Taylor-Green).
     """
     if format not in FORMATS:
         raise ValueError(f"neighbor format must be one of {FORMATS}, got format={format!r}")
