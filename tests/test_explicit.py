@@ -78,7 +78,8 @@ def test_energy_error_bounded_without_drift(tgv):
 def test_overflow_reallocates_and_matches_large_allocation(caplog):
     """A list allocated with no head room overflows as the lattice deforms; the driver must
     reallocate, log it and redo the chunk. Viscous flow, so round-off differences are not amplified."""
-    setup = scenes.build(dataclasses.replace(scenes.preset("taylor_green"), dx=1 / 20), dtype=jnp.float64)
+    setup = scenes.build(dataclasses.replace(scenes.preset("taylor_green"), dx=1 / 20, neighbor_capacity=1.25,
+                                             cell_capacity=1.25), dtype=jnp.float64)  # the driver grows from jax-md's
     tight = neighbor_search(setup.system.space, setup.cutoff, setup.skin, capacity_multiplier=1.0)
     with caplog.at_level("WARNING", logger="vsph_jax"):
         small = driver.simulate(setup, t_end=0.6, frame_interval=0.15, nbrs=tight.allocate(setup.state.position))
