@@ -191,6 +191,8 @@ def test_cell_capacity_is_its_own_multiplier_and_overflows_are_named():
     assert bool(did_overflow(slots)) and overflow_reason(slots).startswith("neighbour slots")
     cells = search._rebuild_dense(internal, dataclasses.replace(plain, cell_list_capacity=1))
     assert bool(did_overflow(cells)) and overflow_reason(cells).startswith("cell list")
+    batch = dataclasses.replace(slots, error=jax.tree.map(lambda a, b: jnp.stack([a, b]), slots.error, cells.error))
+    assert "neighbour slots" in overflow_reason(batch) and "cell list" in overflow_reason(batch)  # any member's bits
     for name in ("capacity_multiplier", "cell_capacity_multiplier"):
         with pytest.raises(ValueError, match=f"{name}=0.5"):
             neighbor_search(space, 2 * h, 0.3 * h, **{name: 0.5})

@@ -53,7 +53,7 @@ from .checkpoint import Checkpoint, CheckpointError
 from .diagnostics import DENSITY_TOLERANCE, FAULTS, FaultCheck, reduce_stats
 from .explicit import central_difference
 from .lagrangian import System, density, pressure
-from .neighbors import FORMATS, NeighborSearch, format_of, neighbor_search, overflow_reason, pairs_of, restore, snapshot
+from .neighbors import FORMATS, NeighborSearch, format_of, overflow_reason, pairs_of, restore, snapshot
 from .particles import State
 from .scenes import Setup, scene_to_dict
 
@@ -337,9 +337,7 @@ def simulate(
         config["energy_tolerance"] = float(energy_tolerance)
     if resume is not None:
         resume.check_matches(config)
-    search = neighbor_search(system.space, setup.cutoff, setup.skin, format=neighbor_format,
-                             capacity_multiplier=setup.scene.neighbor_capacity,
-                             cell_capacity_multiplier=setup.scene.cell_capacity)
+    search = setup.neighbor_search(neighbor_format, space=system.space)
     if method == "isph":
         from .projection import check_model
 

@@ -342,10 +342,11 @@ def did_overflow(nbrs: NeighborList) -> jax.Array:
 
 
 def overflow_reason(nbrs: NeighborList) -> str:
-    """Which capacity a list that overflowed ran out of, in words (host side; "" when none did)."""
+    """Which capacity a list that overflowed ran out of, in words (host side; "" when none did). The error
+    code is a set of bits; a batch of lists (an ensemble) reports every bit any member set."""
     partition, _ = _jax_md()
     pec = partition.PartitionErrorCode
-    code = int(np.max(np.asarray(nbrs.error.code)))
+    code = int(np.bitwise_or.reduce(np.ravel(np.asarray(nbrs.error.code))))
     names = [(pec.NEIGHBOR_LIST_OVERFLOW, f"neighbour slots ({int(nbrs.max_occupancy)} a particle)"),
              (pec.CELL_LIST_OVERFLOW, f"cell list ({nbrs.cell_list_capacity} a cell)")]
     return " and ".join(text for bit, text in names if code & int(bit))

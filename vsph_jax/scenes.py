@@ -65,8 +65,9 @@ H_FACTOR_RANGE = (1.0, 2.0)  # h/dx allowed for both kernels (support 2h)
 # neighbours, overflowed at t = 0.1 in the Taylor-Green vortex and at t = 0.17 in the Re = 100 cavity (the driver
 # reallocated 43-44); the projection's Taylor-Green record (wendland_c2, h = 1.85 dx) overflowed its cell list,
 # 31 for 25 a cell, in its first chunk at 50 x 50. Each overflow costs a reallocation and a recompilation of the
-# chunk (the 50 x 50 projection run to t = 2: 28 s as a whole against 16-18 s without). The slots are paid in every
-# pair sum; the cell list only in a rebuild.
+# chunk (that 50 x 50 projection run to t = 2 in examples/validate_taylor_green.py, 2026-12-21: 34.0 s with the
+# reallocation against 19.7 and 16.3 s without). The slots are paid in every pair sum, the cell list only in a
+# rebuild: the projection needs no more than 1.25 slots here (README, "Your own scene from a TOML file").
 CAPACITY_STRAINED = 1.6
 
 
@@ -459,10 +460,11 @@ class Setup:
     n_wall: int
     extras: dict = field(default_factory=dict)
 
-    def neighbor_search(self, format: str = "dense") -> NeighborSearch:
+    def neighbor_search(self, format: str = "dense", space=None) -> NeighborSearch:
         """The scene's neighbour search: pairs within ``cutoff + skin``, with the scene's head room
-        (``neighbor_capacity`` for each particle's slots, ``cell_capacity`` for the cell list)."""
-        return neighbor_search(self.system.space, self.cutoff, self.skin, format=format,
+        (``neighbor_capacity`` for each particle's slots, ``cell_capacity`` for the cell list), in ``space``
+        (default the built system's; the driver passes a caller's own system's)."""
+        return neighbor_search(self.system.space if space is None else space, self.cutoff, self.skin, format=format,
                                capacity_multiplier=self.scene.neighbor_capacity,
                                cell_capacity_multiplier=self.scene.cell_capacity)
 
