@@ -6,7 +6,11 @@ import os
 import shutil
 import tempfile
 
-os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
+# Two host devices in every test process, so that test_rollout shards an ensemble over them in the worker itself
+# (issue 4) instead of a subprocess that imports everything again; a computation not sharded runs on the first as
+# before (measured 2026-12-22: a rollout gradient's compile and run times alike with one device and with two).
+if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip()
 
 # One persistent compilation cache for the whole test run, in a fresh temporary folder: the process that
 # starts pytest makes it and removes it at the end; xdist's workers, the CLI's and notebooks' subprocesses

@@ -57,16 +57,6 @@ def test_run_bad_input_one_line_error(tmp_path):
     assert r.returncode == 2 and "dx=-1.0" in r.stderr and "Traceback" not in r.stderr
 
 
-def test_run_projection(tmp_path):
-    out = tmp_path / "isph"
-    r = _vsph("run", "hydrostatic", "--method", "isph", "--dx", "0.1", "--t-end", "0.1", "--out", str(out),
-              "--no-progress", "--no-vtk")
-    assert r.returncode == 0, r.stderr
-    summary = json.loads((out / "summary.json").read_text())
-    assert summary["method"] == "isph" and summary["status"] == "ok"
-    assert summary["diagnostics"]["solver_residual_max"] < 1e-3
-
-
 def test_run_cfl_plans_with_the_frame_interval(tmp_path):
     """--cfl: the frame interval is the ceiling of dt, each chunk a whole fraction of it."""
     out = tmp_path / "cfl"
@@ -78,9 +68,9 @@ def test_run_cfl_plans_with_the_frame_interval(tmp_path):
     assert summary["dt_min"] < summary["dt"] and summary["steps"] == round(0.1 / summary["dt_min"])
 
 
-def test_run_with_compilation_cache(tmp_path):
-    """--compilation-cache DIR: the first run fills DIR with compiled executables, a second run of the same scene
-    loads them and writes the same frames."""
+def test_run_projection_with_compilation_cache(tmp_path):
+    """--method isph runs and meets its solver tolerance; --compilation-cache DIR: the first run fills DIR with
+    compiled executables, a second run of the same scene loads them and writes the same frames."""
     cache = tmp_path / "xla"
     finals = []
     for k in range(2):
@@ -88,6 +78,9 @@ def test_run_with_compilation_cache(tmp_path):
         r = _vsph("run", "hydrostatic", "--method", "isph", "--dx", "0.1", "--t-end", "0.05", "--out", str(out),
                   "--no-progress", "--no-vtk", "--compilation-cache", str(cache))
         assert r.returncode == 0, r.stderr
+        summary = json.loads((out / "summary.json").read_text())
+        assert summary["method"] == "isph" and summary["status"] == "ok" and summary["steps"] > 0
+        assert summary["diagnostics"]["solver_residual_max"] < 1e-3
         chunks = sorted(p.name for p in cache.iterdir() if p.name.startswith("jit_chunk"))
         if k == 0:
             entries = chunks

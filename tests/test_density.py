@@ -2,6 +2,7 @@
 
 import dataclasses
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -13,6 +14,12 @@ from vsph_jax.kernels import CubicSpline, WendlandC2
 from vsph_jax.neighbors import did_overflow, make_space, neighbor_search, pairs_of
 
 import reference
+
+# The library's sums are compiled where they run (inside a step); here each is compiled whole too (eqx.filter_jit:
+# the space and kernel static): run op by op, a sum compiles each of its operations apart, several times longer.
+density_of = eqx.filter_jit(summation_density)
+rate_of = eqx.filter_jit(density_rate)
+support_of = eqx.filter_jit(support_pairs)
 
 
 @pytest.mark.parametrize("dim", [2, 3])
@@ -28,7 +35,7 @@ def test_lattice_density_equals_independent_sum(dim, fmt, dtype, tol):
     x = jnp.asarray(pos, dtype)
     nbrs = search.allocate(x)
     m = jnp.full((pos.shape[0],), 1.0, dtype)
-    rho = summation_density(x, m, pairs_of(nbrs), space, CubicSpline(dim=dim), jnp.asarray(h, dtype))
+    rho = density_of(x, m, pairs_of(nbrs), space, CubicSpline(dim=dim), jnp.asarray(h, dtype))
     # independent: sum over the infinite lattice of W(|k| dx) (all particles equal)
     k = np.arange(-4, 5) * dx
     offs = np.stack(np.meshgrid(*[k] * dim, indexing="ij"), -1).reshape(-1, dim)
@@ -46,7 +53,7 @@ def test_lattice_mass_gives_rest_density(dim):
         pos = jnp.asarray(boundaries.lattice([0.0] * dim, [L] * dim, dx))
         space = make_space([0.0] * dim, [L] * dim, [True] * dim, margin=0.0)
         nbrs = neighbor_search(space, 2 * h, 0.0).allocate(pos)
-        rho = summation_density(pos, jnp.full((pos.shape[0],), m), pairs_of(nbrs), space, kernel, jnp.asarray(h))
+        rho = density_of(pos, jnp.full((pos.shape[0],), m), pairs_of(nbrs), space, kernel, jnp.asarray(h))
         np.testing.assert_allclose(np.asarray(rho), rho0, rtol=1e-12)
 
 
@@ -64,9 +71,9 @@ def test_random_density_and_rate_match_brute_force(dim):
         search = neighbor_search(space, 2 * h, 0.05, format=fmt)
         nbrs = search.allocate(jnp.asarray(pos))
         pairs = pairs_of(nbrs)
-        rho = summation_density(jnp.asarray(pos), jnp.asarray(mass), pairs, space, CubicSpline(dim=dim), jnp.asarray(h))
+        rho = density_of(jnp.asarray(pos), jnp.asarray(mass), pairs, space, CubicSpline(dim=dim), jnp.asarray(h))
         np.testing.assert_allclose(np.asarray(rho), reference.density(pos, mass, h, lengths), rtol=1e-12)
-        rate = density_rate(jnp.asarray(pos), jnp.asarray(vel), jnp.asarray(mass), pairs, space, CubicSpline(dim=dim),
+        rate = rate_of(jnp.asarray(pos), jnp.asarray(vel), jnp.asarray(mass), pairs, space, CubicSpline(dim=dim),
                             jnp.asarray(h))
         g = reference.grad_w(reference.displacements(pos, lengths), h, dim)
         v_ab = vel[:, None, :] - vel[None, :, :]
@@ -82,8 +89,8 @@ def test_pairs_beyond_support_are_masked():
     h = jnp.asarray(0.05)
     k = CubicSpline(dim=2)
     m = jnp.ones((120,))
-    tight = summation_density(pos, m, pairs_of(neighbor_search(space, 0.1, 0.0).allocate(pos)), space, k, h)
-    loose = summation_density(pos, m, pairs_of(neighbor_search(space, 0.1, 0.2).allocate(pos)), space, k, h)
+    tight = density_of(pos, m, pairs_of(neighbor_search(space, 0.1, 0.0).allocate(pos)), space, k, h)
+    loose = density_of(pos, m, pairs_of(neighbor_search(space, 0.1, 0.2).allocate(pos)), space, k, h)
     np.testing.assert_allclose(np.asarray(loose), np.asarray(tight), rtol=1e-14)
 
 
@@ -104,7 +111,6 @@ def test_density_jacobian_equals_autodiff(dim, fmt):
     kernel = CubicSpline(dim=dim)
     space = make_space([0.0] * dim, [L] * dim, [True] + [False] * (dim - 1), margin=0.5)
     pairs = pairs_of(neighbor_search(space, 2 * float(h), 0.05, format=fmt).allocate(pos))
-    geom = pair_geometry(pos, pairs, space, kernel, h)
     live = pairs.of_i(fluid) | pairs.of_j(fluid)
 
     def rho_fn(x, frozen):
@@ -113,16 +119,18 @@ def test_density_jacobian_equals_autodiff(dim, fmt):
         wgt = jnp.where(live, wgt, jax.lax.stop_gradient(wgt)) if frozen else wgt
         return mass * kernel(jnp.zeros(()), h) + pairs.sum_over_j(wgt * pairs.of_j(mass))
 
-    for frozen in (False, True):
+    def both(x, w, u, frozen):  # the Jacobian's products and autodiff's, compiled whole
+        geom = pair_geometry(x, pairs, space, kernel, h)
         jac = density_jacobian(geom, mass, kernel, h, live=live if frozen else None)
-        rho, vjp = jax.vjp(lambda x: rho_fn(x, frozen), pos)
-        gw = jax.jvp(lambda x: rho_fn(x, frozen), (pos,), (w,))[1]
-        (gtu,) = vjp(u)
-        np.testing.assert_allclose(np.asarray(jac.jvp(w)), np.asarray(gw), rtol=0,
-                                   atol=1e-12 * float(jnp.abs(gw).max()))
-        np.testing.assert_allclose(np.asarray(jac.vjp(u)), np.asarray(gtu), rtol=0,
-                                   atol=1e-12 * float(jnp.abs(gtu).max()))
-    assert float(jnp.abs(gtu).max()) > 0 and bool(jnp.any(~live & geom.mask))  # the mask removed some pairs
+        gw = jax.jvp(lambda y: rho_fn(y, frozen), (x,), (w,))[1]
+        gtu = jax.vjp(lambda y: rho_fn(y, frozen), x)[1](u)[0]
+        return jac.jvp(w), gw, jac.vjp(u), gtu, geom.mask
+
+    for frozen in (False, True):
+        jw, gw, ju, gtu, mask = jax.jit(both, static_argnums=3)(pos, w, u, frozen)
+        np.testing.assert_allclose(np.asarray(jw), np.asarray(gw), rtol=0, atol=1e-12 * float(jnp.abs(gw).max()))
+        np.testing.assert_allclose(np.asarray(ju), np.asarray(gtu), rtol=0, atol=1e-12 * float(jnp.abs(gtu).max()))
+    assert float(jnp.abs(gtu).max()) > 0 and bool(jnp.any(~live & mask))  # the mask removed some pairs
 
 
 @pytest.mark.parametrize("dim, periodic", [(2, (True, True)), (2, (True, False)), (3, (False, True, False))])
@@ -143,9 +151,10 @@ def test_dense_rebuild_equals_jax_md(dim, periodic):
     assert nbrs.cell_list_fn is not None  # the cell-list path is the one rebuilt by hand
     x1 = space.wrap(x0 + jnp.asarray(rng.normal(scale=0.2 * dx, size=pos.shape)))  # some moved beyond skin / 2
     internal = space.internal(x1)
-    ours = search._rebuild_dense(internal, nbrs)
+    rebuild = jax.jit(search._rebuild_dense)  # compiled, as the driver runs it (op by op it takes much longer)
+    ours = rebuild(internal, nbrs)
     with jax.numpy_rank_promotion("allow"):
-        theirs = search._fns.update(internal, nbrs)
+        theirs = jax.jit(search._fns.update)(internal, nbrs)
     assert not bool(did_overflow(ours)) and not bool(did_overflow(theirs))
     np.testing.assert_array_equal(np.asarray(ours.idx), np.asarray(theirs.idx))
     np.testing.assert_array_equal(np.asarray(ours.reference_position), np.asarray(theirs.reference_position))
@@ -165,7 +174,7 @@ def test_dense_rebuild_equals_jax_md(dim, periodic):
     # cut the capacity below the occupancy: both must report the overflow (never silently drop pairs)
     k = int(np.max(np.sum(np.asarray(theirs.idx) < pos.shape[0], axis=1)))
     small = dataclasses.replace(nbrs, idx=nbrs.idx[:, : k - 2], max_occupancy=k - 2)
-    assert bool(did_overflow(search._rebuild_dense(internal, small)))
+    assert bool(did_overflow(rebuild(internal, small)))
     with jax.numpy_rank_promotion("allow"):
         assert bool(did_overflow(search._fns.update(internal, small)))
 
@@ -187,9 +196,10 @@ def test_cell_capacity_is_its_own_multiplier_and_overflows_are_named():
     search, internal = neighbor_search(space, 2 * h, 0.3 * h), space.internal(pos)
     k = int(np.max(np.sum(np.asarray(plain.idx) < pos.shape[0], axis=1)))  # the most pairs a particle has
     assert plain.max_occupancy > k
-    slots = search._rebuild_dense(internal, dataclasses.replace(plain, idx=plain.idx[:, : k - 2], max_occupancy=k - 2))
+    rebuild = jax.jit(search._rebuild_dense)
+    slots = rebuild(internal, dataclasses.replace(plain, idx=plain.idx[:, : k - 2], max_occupancy=k - 2))
     assert bool(did_overflow(slots)) and overflow_reason(slots).startswith("neighbour slots")
-    cells = search._rebuild_dense(internal, dataclasses.replace(plain, cell_list_capacity=1))
+    cells = rebuild(internal, dataclasses.replace(plain, cell_list_capacity=1))
     assert bool(did_overflow(cells)) and overflow_reason(cells).startswith("cell list")
     batch = dataclasses.replace(slots, error=jax.tree.map(lambda a, b: jnp.stack([a, b]), slots.error, cells.error))
     assert "neighbour slots" in overflow_reason(batch) and "cell list" in overflow_reason(batch)  # any member's bits
@@ -220,7 +230,7 @@ def test_support_pairs_keep_exactly_the_pairs_within_2h(fmt):
     within = valid & ((d**2).sum(-1) < (2 * float(h)) ** 2)
     counts = np.bincount(i_all[within], minlength=n)
     capacity = int(counts.max()) + 1
-    kept, lost = support_pairs(x, pairs, space, kernel, h, capacity)
+    kept, lost = support_of(x, pairs, space, kernel, h, capacity)
     assert not bool(lost)
     if fmt == "dense":
         assert kept.j.shape == (n, capacity) and capacity < j_all.shape[1]
@@ -231,13 +241,13 @@ def test_support_pairs_keep_exactly_the_pairs_within_2h(fmt):
             assert np.all(np.asarray(kept.j[a])[len(want):] == n)  # padding after them
     else:
         np.testing.assert_array_equal(np.asarray(kept.valid), within)
-    rho_all = summation_density(x, mass, pairs, space, kernel, h)
-    rho_kept = summation_density(x, mass, kept, space, kernel, h)
+    rho_all = density_of(x, mass, pairs, space, kernel, h)
+    rho_kept = density_of(x, mass, kept, space, kernel, h)
     np.testing.assert_allclose(np.asarray(rho_kept), np.asarray(rho_all), rtol=1e-6)
     if fmt == "dense":
-        _, lost = support_pairs(x, pairs, space, kernel, h, int(counts.max()))  # exactly enough
+        _, lost = support_of(x, pairs, space, kernel, h, int(counts.max()))  # exactly enough
         assert not bool(lost)
-        _, lost = support_pairs(x, pairs, space, kernel, h, int(counts.max()) - 1)
+        _, lost = support_of(x, pairs, space, kernel, h, int(counts.max()) - 1)
         assert bool(lost)
 
 

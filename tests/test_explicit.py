@@ -33,7 +33,7 @@ def test_step_solves_discrete_euler_lagrange(name):
     nbrs = search.allocate(state.position)
     _, step = central_difference(search)
     dt = jnp.asarray(setup.dt)
-    new, nbrs2, _ = step(state, nbrs, setup.system, dt)
+    new, nbrs2, _ = jax.jit(step)(state, nbrs, setup.system, dt)
     pairs = pairs_of(nbrs2)
     x_prev = state.position - dt * state.velocity
     x_n, x_next = state.position, new.position
@@ -41,9 +41,9 @@ def test_step_solves_discrete_euler_lagrange(name):
     def action(x):
         return discrete_lagrangian(x_prev, x, setup.system, pairs, dt) + discrete_lagrangian(x, x_next, setup.system, pairs, dt)
 
-    residual = np.asarray(jax.grad(action)(x_n))
+    residual = np.asarray(jax.jit(jax.grad(action))(x_n))
     fluid = np.asarray(setup.system.particles.kind) == FLUID
-    force = np.asarray(jax.grad(lambda x: lagrangian(x, state.velocity, setup.system, pairs)[0])(x_n))
+    force = np.asarray(jax.jit(jax.grad(lambda x: lagrangian(x, state.velocity, setup.system, pairs)[0]))(x_n))
     scale = float(dt) * np.abs(force[fluid]).max()
     assert scale > 0
     assert np.abs(residual[fluid]).max() < 1e-9 * scale

@@ -50,7 +50,7 @@ def test_pressure_force_equals_eq31(case):
     name, setup, state, pairs = case
     system = setup.system
     x = state.position
-    force = -jax.grad(lambda y: potential_energy(y, system, pairs)[0])(x)
+    force = -jax.jit(jax.grad(lambda y: potential_energy(y, system, pairs)[0]))(x)
     # hand-derived, brute force over all pairs
     p_ = system.particles
     pos, mass = np.asarray(x), np.asarray(p_.mass)
@@ -78,8 +78,9 @@ def test_viscous_forces_equal_morris_and_monaghan(case):
                  ArtificialViscosity(alpha=jnp.asarray(alpha), sound_speed=jnp.asarray(c0)))
         sys2 = dataclasses.replace(system, model=dataclasses.replace(system.model, dissipation=terms))
         x, v = state.position, state.velocity
-        _, rho = potential_energy(x, sys2, pairs)
-        force = -jax.grad(rayleigh_dissipation, argnums=1)(x, v, sys2, pairs, rho)
+        rho, force = jax.jit(lambda x, v, sys2: (  # compiled whole: op by op it takes several times longer
+            lambda rho: (rho, -jax.grad(rayleigh_dissipation, argnums=1)(x, v, sys2, pairs, rho)))(
+            potential_energy(x, sys2, pairs)[1]))(x, v, sys2)
         pos, vel, mass = np.asarray(x), np.asarray(v), np.asarray(system.particles.mass)
         fluid = np.asarray(system.particles.kind) == FLUID
         h = float(system.model.h)
@@ -108,8 +109,8 @@ def test_no_slip_wall_extrapolation(name):
     search = neighbor_search(system.space, setup.cutoff, setup.skin)
     pairs = pairs_of(search.allocate(state.position))
     x, v = state.position, state.velocity
-    rho = potential_energy(x, system, pairs)[1] if system.model.volumetric is not None else None
-    force = -jax.grad(rayleigh_dissipation, argnums=1)(x, v, system, pairs, rho)
+    rho = jax.jit(lambda x: potential_energy(x, system, pairs)[1])(x) if system.model.volumetric is not None else None
+    force = -jax.jit(jax.grad(rayleigh_dissipation, argnums=1))(x, v, system, pairs, rho)
     pos, mass = np.asarray(x), np.asarray(system.particles.mass)
     fluid = np.asarray(system.particles.kind) == FLUID
     lo, hi = (np.asarray(b, np.float64) for b in morris.wall_box)
@@ -138,9 +139,9 @@ def test_internal_forces_conserve_momentum(dim):
                                    MorrisViscosity(viscosity=jnp.asarray(0.05)))))
     pairs = pairs_of(search.allocate(state.position))
     x, v = state.position, state.velocity
-    f_p = -jax.grad(lambda y: potential_energy(y, system, pairs)[0])(x)
-    _, rho = potential_energy(x, system, pairs)
-    dissip = jax.grad(lambda w, s: rayleigh_dissipation(x, w, s, pairs, rho))
+    f_p = -jax.jit(jax.grad(lambda y: potential_energy(y, system, pairs)[0]))(x)
+    rho = jax.jit(lambda x: potential_energy(x, system, pairs)[1])(x)
+    dissip = jax.jit(jax.grad(lambda w, s: rayleigh_dissipation(x, w, s, pairs, rho)))
     f_morris = -dissip(v, dataclasses.replace(system, model=dataclasses.replace(system.model, dissipation=system.model.dissipation[1:])))
     f_av = -dissip(v, dataclasses.replace(system, model=dataclasses.replace(system.model, dissipation=system.model.dissipation[:1])))
     for f in (f_p, f_av, f_morris):

@@ -37,11 +37,16 @@ def test_operator_equals_paper_K(dim):
     system = setup.system
     pairs = pairs_of(neighbor_search(system.space, setup.cutoff, setup.skin).allocate(state.position))
     dt = 0.01
-    ps = pressure_system(state.position, system, pairs, dt, 0.5)
     n = state.position.shape[0]
-    assert 150 <= n <= 400 and bool(jnp.all(ps.constrained))
-    A = np.asarray(jax.vmap(ps.apply, in_axes=1, out_axes=1)(jnp.eye(n)))
-    rho = np.asarray(ps.rho)
+
+    @jax.jit  # one compiled program (run op by op, the vmap over n unit vectors takes several times longer)
+    def assemble(x):
+        ps = pressure_system(x, system, pairs, dt, 0.5)
+        return jax.vmap(ps.apply, in_axes=1, out_axes=1)(jnp.eye(n, dtype=x.dtype)), ps.rho, ps.constrained
+
+    A, rho, constrained = assemble(state.position)
+    assert 150 <= n <= 400 and bool(jnp.all(constrained))
+    A, rho = np.asarray(A), np.asarray(rho)
     K_op = rho[:, None] ** 2 * A
 
     pos, m = np.asarray(state.position), np.asarray(system.particles.mass)
@@ -81,23 +86,29 @@ def test_cg_equals_dense_and_meets_constraint(tank):
         np.random.default_rng(1).uniform(0, 5000, size=state.pressure.shape)))
     _, step_cg = fractional_step(search, solver=ConjugateGradient(tol=1e-10, regularization=0.0))
     _, step_dense = fractional_step(search, solver=DenseSolve())
-    a, nb, stats_a = step_cg(state, nbrs, setup.system, dt)
-    b, _, _ = step_dense(state, nbrs, setup.system, dt)
+    a, nb, stats_a = jax.jit(step_cg)(state, nbrs, setup.system, dt)
+    b, _, _ = jax.jit(step_dense)(state, nbrs, setup.system, dt)
     assert float(stats_a.solver_residual) < 1e-10
     np.testing.assert_allclose(np.asarray(a.pressure_half), np.asarray(b.pressure_half), rtol=0,
                                atol=1e-7 * np.abs(np.asarray(b.pressure_half)).max())
     np.testing.assert_allclose(np.asarray(a.velocity), np.asarray(b.velocity), rtol=0, atol=1e-9)
     # the constraint after the projection: rate of (v^{n+1/2} + v^{n-1/2}) on constrained unknowns,
     # against the stabilisation L dP and the finite-k term 2 V0 dP / (k dt) (zero here)
-    ps = pressure_system(state.position, setup.system, pairs_of(nb), dt, 0.95, 0.05)
-    dp = a.pressure_half - ps.expand(state.pressure_half)  # wall columns share the representative's value
-    lhs = np.asarray(ps.restrict(ps.weight * ps.density_rate(a.velocity + state.velocity)))
-    allowed = np.asarray(ps.restrict(ps.stabilization(dp))) + np.asarray(ps.compliance * dp)
-    resid = np.where(np.asarray(ps.constrained), lhs - allowed, 0.0)
-    rhs = np.asarray(ps.restrict(ps.weight * ps.density_rate(state.velocity)))
-    assert np.linalg.norm(resid) < 1e-8 * np.linalg.norm(np.where(np.asarray(ps.constrained), rhs, 0.0))
+
+    @jax.jit
+    def constraint(a, state, nb):
+        ps = pressure_system(state.position, setup.system, pairs_of(nb), dt, 0.95, 0.05)
+        dp = a.pressure_half - ps.expand(state.pressure_half)  # wall columns share the representative's value
+        lhs = ps.restrict(ps.weight * ps.density_rate(a.velocity + state.velocity))
+        allowed = ps.restrict(ps.stabilization(dp)) + ps.compliance * dp
+        rhs = ps.restrict(ps.weight * ps.density_rate(state.velocity))
+        return lhs, allowed, rhs, ps.constrained, ps.unknown
+
+    lhs, allowed, rhs, constrained, unknown = map(np.asarray, constraint(a, state, nb))
+    resid = np.where(constrained, lhs - allowed, 0.0)
+    assert np.linalg.norm(resid) < 1e-8 * np.linalg.norm(np.where(constrained, rhs, 0.0))
     # free-surface particles end at P = 0
-    unconstrained = np.asarray(ps.unknown & ~ps.constrained)
+    unconstrained = unknown & ~constrained
     assert unconstrained.any()
     assert np.all(np.asarray(a.pressure_half)[unconstrained] == 0.0)
 
@@ -107,7 +118,7 @@ def test_pressure_force_from_autodiff_equals_eq31(tank):
     pairs = pairs_of(search.allocate(state.position))
     system = setup.system
     P = jnp.asarray(np.random.default_rng(2).uniform(-2000, 8000, size=state.pressure.shape))
-    force = -jax.grad(lambda x: pressure_energy(x, P, system, pairs))(state.position)
+    force = -jax.jit(jax.grad(lambda x: pressure_energy(x, P, system, pairs)))(state.position)
     pos, m = np.asarray(state.position), np.asarray(system.particles.mass)
     rho = reference.density(pos, m, float(system.model.h), _lengths(setup.scene), np.asarray(system.particles.density_offset))
     expected = reference.pressure_force(pos, m, rho, np.asarray(P), float(system.model.h), _lengths(setup.scene))
@@ -129,10 +140,15 @@ def test_step_force_equals_grad_of_lagrangian_terms(tank):
     P = jnp.asarray(rng.uniform(-2000, 8000, size=state.pressure.shape))
     v = jnp.asarray(rng.normal(size=state.velocity.shape))
     x = state.position
-    ps = pressure_system(x, system, pairs, 1e-3, 0.95)
-    got = np.asarray(explicit_force(x, v, P, system, pairs, ps))
-    want = -jax.grad(lambda y: external_energy(y, system) + pressure_energy(y, P, system, pairs, x))(x)
-    want = np.asarray(want - jax.grad(rayleigh_dissipation, argnums=1)(x, v, system, pairs, ps.rho))
+
+    @jax.jit
+    def both(x, v, P):
+        ps = pressure_system(x, system, pairs, 1e-3, 0.95)
+        got = explicit_force(x, v, P, system, pairs, ps)
+        want = -jax.grad(lambda y: external_energy(y, system) + pressure_energy(y, P, system, pairs, x))(x)
+        return got, want - jax.grad(rayleigh_dissipation, argnums=1)(x, v, system, pairs, ps.rho)
+
+    got, want = map(np.asarray, both(x, v, P))
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-11 * np.abs(want).max())
 
 
@@ -148,7 +164,7 @@ def test_step_solves_euler_lagrange_of_eq23():
     nbrs = search.allocate(state.position)
     _, step = fractional_step(search, solver=DenseSolve())
     dt = jnp.asarray(setup.dt)
-    new, nb, _ = step(state, nbrs, setup.system, dt)
+    new, nb, _ = jax.jit(step)(state, nbrs, setup.system, dt)
     pairs = pairs_of(nb)
     x_prev = state.position - dt * state.velocity
     # the pressure that entered the step, before the periodic box's constant was removed:
@@ -160,8 +176,8 @@ def test_step_solves_euler_lagrange_of_eq23():
         return (discrete_lagrangian_fractional(x_prev, x, state.pressure_half, setup.system, pairs, dt)
                 + discrete_lagrangian_fractional(x, new.position, p_half, setup.system, pairs, dt))
 
-    residual = np.asarray(jax.grad(action)(state.position))
-    force = np.asarray(jax.grad(lambda x: pressure_energy(x, p_half, setup.system, pairs))(state.position))
+    residual = np.asarray(jax.jit(jax.grad(action))(state.position))
+    force = np.asarray(jax.jit(jax.grad(lambda x: pressure_energy(x, p_half, setup.system, pairs)))(state.position))
     assert np.abs(residual).max() < 1e-8 * float(dt) * np.abs(force).max()
 
 
@@ -175,8 +191,10 @@ def test_step_solves_euler_lagrange_of_eq23():
 ])
 def test_hydrostatic_tank_projection(constraint):
     """H/dx = 40: bottom pressure within 1 % of rho g H, spurious speed below 1e-3 sqrt(gH) after
-    settling, fluid volume (sum m/rho) drift under 0.5 % over 2 s."""
-    scene = dataclasses.replace(scenes.preset("hydrostatic"), dx=1 / 40, hydrostatic_start=False)
+    settling, fluid volume (sum m/rho) drift under 0.5 % over 2 s. The tank is half the preset's width, 20 columns
+    by 40 rows (the 40 x 40 tank's run took 90-100 s of the suite on 2026-12-21/22; it passes too)."""
+    scene = dataclasses.replace(scenes.preset("hydrostatic"), dx=1 / 40, hydrostatic_start=False, upper=(0.5, 1.2),
+                                fluid_blocks=(((0.0, 0.0), (0.5, 1.0)),))
     setup = scenes.build(scene, dtype=jnp.float64, method="isph")
     frames = []
     result = driver.simulate(setup, method="isph", t_end=2.0, frame_interval=0.5, on_frame=lambda i, f: frames.append(f),
@@ -470,7 +488,7 @@ def test_standard_form_keeps_the_taylor_green_pressure_bounded():
     for incremental in (False, True):
         nbrs = search.allocate(setup.state.position, extra_capacity=8)
         init, step = fractional_step(search, **(scene.projection_options | {"incremental": incremental}))
-        state, _ = init(setup.state, nbrs, setup.system, dt)
+        state, _ = jax.jit(init)(setup.state, nbrs, setup.system, dt)
         step = jax.jit(step)
         peaks[incremental] = 0.0
         for _ in range(20):

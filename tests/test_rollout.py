@@ -6,11 +6,7 @@ viscosity-identification example in its small mode.
 All in float64 on a small tank (a 0.2 x 0.4 water column at the left of a 0.6 m tank, dx = 0.04:
 50 fluid and 156 wall particles, gravity, laminar and artificial viscosity), 20 steps."""
 import dataclasses
-import json
 import os
-import subprocess
-import sys
-import textwrap
 from pathlib import Path
 
 import jax
@@ -96,12 +92,21 @@ class Problem:
                                           init_fn=init_fn)
         self.nbrs = rollout.allocate_for(self.rollout_fn, self.state, self.system, self.dt, self.search,
                                          check_solver=False)
-        self.loss = jax.jit(self.loss_fn)
         self.grad = jax.jit(jax.grad(self.loss_fn))
 
     def loss_fn(self, values):
         state, system = inverse.apply(self.params, values, self.state, self.system)
         return loss_of(self.rollout_fn(state, self.nbrs, system, self.dt))
+
+    def loss(self, values):
+        """loss_fn's value through the rollout that allocate_for compiled (jax.jit of the same function: one
+        compile fewer than jax.jit(loss_fn)); the parameters are applied outside it."""
+        state, system = inverse.apply(self.params, values, self.state, self.system)
+        return loss_of(_compiled(self.rollout_fn)(state, self.nbrs, system, self.dt))
+
+
+def _compiled(fn):
+    return jax.jit(fn)  # jax.jit of one function shares its traces and compiled programs
 
 
 @pytest.fixture(scope="session")
@@ -228,7 +233,11 @@ def test_symmetric_adjoint_equals_autodiff(problems):
         make_step("isph", prob.search, adjoint="symmetric")
 
 
-@pytest.mark.parametrize("save_solves", [False, True])
+@pytest.mark.parametrize("save_solves", [
+    # the policy that recomputes the forward CG solves in the backward pass: 50-58 s here (2026-12-22), mostly its
+    # compile; the suite keeps the same sqrt(n) schedule with save_solves (the projection's recommended policy)
+    pytest.param(False, marks=pytest.mark.slow),
+    True])
 def test_checkpointed_equals_plain_isph(problems, save_solves):
     """Checkpointed gradients of a projection rollout equal the plain ones, also with the policy that
     keeps the forward CG solutions (save_solves: the backward pass then runs no forward CG)."""
@@ -311,18 +320,28 @@ def test_cg_gradient_equals_dense_gradient(tank):
     assert err_short > 10 * err and np.isfinite(err_short)
 
 
-def test_ensemble_vmap_equals_loop(problems):
+def test_ensemble_sharded_over_two_host_devices_equals_loop(problems):
+    """The ensemble (vmap of a rollout's loss and gradient over a batch of viscosities), its batch sharded over the
+    two host devices of the test process (tests/conftest.py sets XLA_FLAGS=--xla_force_host_platform_device_count=2):
+    the result is sharded the same way, and each member's loss and gradient equal those of the shared problem's
+    compiled loss and gradient, one member at a time."""
     prob = get_problem(problems, "wcsph")
-    nus = jnp.asarray([5e-4, 2e-3])
+    assert len(jax.devices()) >= 2, ("the test process needs two host devices (XLA_FLAGS="
+                                     "--xla_force_host_platform_device_count=2, as tests/conftest.py sets)", jax.devices())
+    devices = jax.devices()[:2]
+    nus = jnp.asarray([5e-4, 1e-3, 2e-3, 4e-3])
 
     def loss(nu):
         return prob.loss_fn(dict(prob.values, viscosity=nu))
 
-    batched = jax.jit(rollout.ensemble(jax.value_and_grad(loss)))(nus)
-    for k, nu in enumerate(nus):  # one member at a time, with the shared problem's compiled loss and gradient
-        values = dict(prob.values, viscosity=nu)
-        np.testing.assert_allclose(batched[0][k], prob.loss(values), rtol=1e-12)
-        np.testing.assert_allclose(batched[1][k], prob.grad(values)["viscosity"], rtol=1e-10)
+    sharded = rollout.shard(nus, devices=devices)
+    assert len(sharded.sharding.device_set) == 2
+    value, grad = jax.jit(rollout.ensemble(jax.value_and_grad(loss)))(sharded)
+    assert value.sharding.device_set == set(devices), value.sharding
+    for k, nu in enumerate(nus):
+        member = dict(prob.values, viscosity=nu)
+        np.testing.assert_allclose(value[k], float(prob.loss(member)), rtol=1e-12)
+        np.testing.assert_allclose(grad[k], float(prob.grad(member)["viscosity"]), rtol=1e-10)
 
 
 def test_rollout_argument_errors(problems):
@@ -357,44 +376,6 @@ def test_overflow_is_reallocated_and_reported(problems):
     assert not bool(traj.overflow) and nbrs.idx.shape[1] > small.idx.shape[1]
     ref = jax.jit(fn)(prob.state, prob.nbrs, prob.system, prob.dt)
     np.testing.assert_allclose(traj.observations, ref.observations, rtol=1e-12)
-
-
-SHARD_SCRIPT = textwrap.dedent("""
-    import json, os, sys
-    sys.path.insert(0, os.environ["ROOT"]); sys.path.insert(0, os.path.join(os.environ["ROOT"], "tests"))
-    import jax, jax.numpy as jnp, numpy as np
-    jax.config.update("jax_enable_x64", True)
-    jax.config.update("jax_numpy_rank_promotion", "raise")
-    assert len(jax.devices()) == 2, jax.devices()
-    from test_rollout import Problem
-    from vsph_jax import rollout
-    prob = Problem("wcsph")
-    loss = lambda nu: prob.loss_fn(dict(prob.values, viscosity=nu))
-    fn = jax.jit(rollout.ensemble(jax.value_and_grad(loss)))
-    sharded = rollout.shard(jnp.asarray(json.loads(os.environ["NUS"])))
-    assert len(sharded.sharding.device_set) == 2
-    value, grad = fn(sharded)
-    assert len(value.sharding.device_set) == 2, value.sharding
-    print("sharded over", sorted(d.id for d in value.sharding.device_set), "ok")
-    print("RESULT", json.dumps([np.asarray(value).tolist(), np.asarray(grad).tolist()]))
-""")
-
-
-def test_ensemble_sharded_over_two_host_devices(problems):
-    """The ensemble's batch sharded over two host devices (a subprocess with two): each member's loss and
-    gradient equal those of the shared problem's compiled loss and gradient, one member at a time."""
-    prob = get_problem(problems, "wcsph")
-    nus = [5e-4, 1e-3, 2e-3, 4e-3]
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", ROOT=str(ROOT),
-               JAX_PLATFORMS="cpu", NUS=json.dumps(nus))
-    out = subprocess.run([sys.executable, "-c", SHARD_SCRIPT], env=env, capture_output=True, text=True, timeout=600)
-    assert out.returncode == 0, out.stdout + out.stderr
-    assert "sharded over [0, 1] ok" in out.stdout
-    values, grads = json.loads(out.stdout.split("RESULT", 1)[1])
-    for k, nu in enumerate(nus):
-        member = dict(prob.values, viscosity=jnp.asarray(nu))
-        np.testing.assert_allclose(values[k], float(prob.loss(member)), rtol=1e-12)
-        np.testing.assert_allclose(grads[k], float(prob.grad(member)["viscosity"]), rtol=1e-10)
 
 
 @pytest.mark.parametrize("name", ["rollout_gradient_map", "identify_viscosity",

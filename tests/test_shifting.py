@@ -1,6 +1,7 @@
 """Particle shifting (vsph_jax.shifting): fixed point, direction, velocity correction, opt-in."""
 import dataclasses
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -11,6 +12,11 @@ from vsph_jax.explicit import central_difference
 from vsph_jax.lagrangian import density
 from vsph_jax.neighbors import neighbor_search, pairs_of
 from vsph_jax.shifting import ParticleShifting
+
+# compiled whole, as inside a step (op by op each operation compiles apart, several times longer)
+density_of = eqx.filter_jit(density)
+shifted = eqx.filter_jit(lambda shifting, *args: shifting(*args))
+displaced = eqx.filter_jit(lambda shifting, *args: shifting.displacement(*args))
 
 
 def _setup(dtype, method="wcsph", **changes):
@@ -26,7 +32,7 @@ def test_uniform_lattice_is_a_fixed_point(dtype):
     setup, _, nbrs = _setup(dtype)
     system, x = setup.system, setup.state.position
     pairs = pairs_of(nbrs)
-    dr = ParticleShifting(coefficient=jnp.asarray(0.1, dtype)).displacement(x, density(x, system, pairs), system, pairs)
+    dr = displaced(ParticleShifting(coefficient=jnp.asarray(0.1, dtype)), x, density_of(x, system, pairs), system, pairs)
     assert float(jnp.max(jnp.abs(dr))) < {jnp.float32: 1e-6, jnp.float64: 1e-12}[dtype] * setup.scene.dx
 
 
@@ -37,10 +43,10 @@ def test_shift_reduces_the_density_spread_of_a_perturbed_lattice():
     v = setup.state.velocity
     spread = []
     for _ in range(5):
-        rho = density(x, system, pairs_of(nbrs))
+        rho = density_of(x, system, pairs_of(nbrs))
         spread.append(float(jnp.std(rho)))
-        x, v = shift(x, v, rho, system, pairs_of(nbrs))
-        nbrs = search.update(x, nbrs)
+        x, v = shifted(shift, x, v, rho, system, pairs_of(nbrs))
+        nbrs = jax.jit(search.update)(x, nbrs)
     assert all(b < a for a, b in zip(spread, spread[1:]))
     assert spread[-1] < 0.8 * spread[0]
 
@@ -50,7 +56,7 @@ def test_velocity_correction_follows_a_smooth_field():
     setup, _, nbrs = _setup(jnp.float64, perturbation=0.2)
     system, x, v = setup.system, setup.state.position, setup.state.velocity
     pairs = pairs_of(nbrs)
-    x1, v1 = ParticleShifting(coefficient=jnp.asarray(0.1))(x, v, density(x, system, pairs), system, pairs)
+    x1, v1 = shifted(ParticleShifting(coefficient=jnp.asarray(0.1)), x, v, density_of(x, system, pairs), system, pairs)
     exact = scenes._velocity_field(setup.scene, np.asarray(x1))
     moved = float(jnp.max(jnp.linalg.norm(x1 - x, axis=-1)))
     assert moved > 1e-3 * setup.scene.dx
@@ -62,6 +68,7 @@ def test_off_by_default_and_zero_coefficient_changes_nothing():
     setup, search, nbrs = _setup(jnp.float64)
     assert setup.system.model.shifting is None
     _, step = central_difference(search)
+    step = jax.jit(step)
     plain, _, _ = step(setup.state, nbrs, setup.system, setup.dt)
     shifted_system = dataclasses.replace(setup.system, model=dataclasses.replace(
         setup.system.model, shifting=ParticleShifting(coefficient=jnp.asarray(0.0))))
