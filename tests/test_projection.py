@@ -455,9 +455,12 @@ def test_standard_form_meets_the_density_feedback_constraint():
     opts = dict(setup.scene.projection_options | scenes.PROJECTION_FORMS["standard"])
     assert opts["free_surface_threshold"] == 0.0 and opts["density_feedback"] == 1.0
     _, step = fractional_step(search, solver=ConjugateGradient(tol=1e-11, regularization=0.0), **opts)
-    a, nb, stats = step(dataclasses.replace(state, pressure_half=jnp.zeros_like(state.pressure)), nbrs, setup.system, dt)
+    # compiled (run op by op this test took 10-47 s in the suite, as its operations' compiles were or were not warm)
+    a, nb, stats = jax.jit(step)(dataclasses.replace(state, pressure_half=jnp.zeros_like(state.pressure)), nbrs,
+                                 setup.system, dt)
     # P^{n-1/2} is only CG's starting point: with an exact solve the step does not depend on it
     _, dense = fractional_step(search, solver=DenseSolve(), **opts)
+    dense = jax.jit(dense)
     rng = np.random.default_rng(3)
     c, _, _ = dense(dataclasses.replace(state, pressure_half=jnp.zeros_like(state.pressure)), nbrs, setup.system, dt)
     d, _, _ = dense(dataclasses.replace(state, pressure_half=jnp.asarray(1e3 * rng.normal(size=state.pressure.shape))),
@@ -465,12 +468,18 @@ def test_standard_form_meets_the_density_feedback_constraint():
     np.testing.assert_allclose(np.asarray(c.velocity), np.asarray(d.velocity), rtol=0, atol=1e-9)
     np.testing.assert_allclose(np.asarray(a.velocity), np.asarray(c.velocity), rtol=0, atol=1e-8)
     assert opts["stabilization"] == 0.05  # Scene.pressure_stabilization's default, fractional_step's too
-    ps = pressure_system(state.position, setup.system, pairs_of(nb), dt, 0.0, opts["stabilization"])
-    assert bool(ps.constrained.all())
-    err = np.asarray(ps.rho) - 1000.0
+
+    @jax.jit
+    def parts(x, v, p, nb):
+        ps = pressure_system(x, setup.system, pairs_of(nb), dt, 0.0, opts["stabilization"])
+        return ps.constrained, ps.rho, ps.weight, ps.weight * ps.density_rate(v), ps.stabilization(p)
+
+    constrained, rho, weight, rate, stabilization = map(np.asarray, parts(state.position, a.velocity,
+                                                                          a.pressure_half, nb))
+    assert constrained.all()
+    err = rho - 1000.0
     assert np.abs(err).max() > 1.0  # the perturbed lattice has density errors to remove
-    rate = np.asarray(ps.weight * ps.density_rate(a.velocity))
-    target = -np.asarray(ps.weight) * err / float(dt) + np.asarray(ps.stabilization(a.pressure_half))
+    target = -weight * err / float(dt) + stabilization
     resid = rate - target
     assert np.abs(resid - resid.mean()).max() < 1e-7 * np.abs(target).max()
 

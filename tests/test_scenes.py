@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from vsph_jax import scenes
+from vsph_jax import driver, scenes
 from vsph_jax.particles import FLUID, WALL
 
 
@@ -142,6 +142,10 @@ def test_overrides_and_unknown_names():
     ({"neighbor_capacity": 0.9}, r"neighbor_capacity=0.9.*\[1, 4\]"),
     ({"cell_capacity": float("nan")}, "cell_capacity=nan"),
     ({"cell_capacity": 5.0}, r"cell_capacity=5.0.*\[1, 4\]"),
+    ({"cell_capacity": {"wcsph": 1.25}}, r"cell_capacity=\{'wcsph': 1.25\}.*one such number for each of"),
+    ({"neighbor_capacity": {"wcsph": 1.25, "isph": 1.3, "sph": 2.0}}, r"neighbor_capacity=.*'sph'"),
+    ({"neighbor_capacity": {"wcsph": 1.25, "isph": 0.5}}, r"neighbor_capacity.isph=0.5.*\[1, 4\]"),
+    ({"neighbor_capacity": "1.5"}, r"neighbor_capacity='1.5'"),
 ])
 def test_more_bad_scene_values_raise_clear_errors(changes, match):
     with pytest.raises(scenes.SceneError, match=match):
@@ -290,11 +294,28 @@ def test_taylor_green_errors_compare_the_staggered_velocity_at_the_step_midpoint
 
 
 def test_setup_neighbor_search_carries_the_scene_capacities():
-    """The presets that strain the lattice get more head room, and Setup.neighbor_search (what the driver and the
-    examples allocate from) passes the scene's two capacities on; an override reaches it."""
+    """The presets that strain the lattice get more head room where each method needs it (the explicit scheme's
+    slots, the projection's cell list in the Taylor-Green vortex), Setup.neighbor_search (what the driver and the
+    examples allocate from) passes the built method's two capacities on; an override reaches it (a number for both
+    methods, or a table per method, from --set and TOML alike); a setup is simulated only by its own method."""
     tg = scenes.preset("taylor_green")
-    assert (tg.neighbor_capacity, tg.cell_capacity) == (scenes.CAPACITY_STRAINED, scenes.CAPACITY_STRAINED)
-    assert scenes.preset("dam_break").neighbor_capacity == 1.25
-    setup = scenes.build(scenes.apply_overrides(tg, {"dx": "0.1", "neighbor_capacity": "1.3"}))
+    strained, default = scenes.CAPACITY_STRAINED, scenes.CAPACITY_DEFAULT
+    assert tg.neighbor_capacity == {"wcsph": strained, "isph": default}
+    assert tg.cell_capacity == {"wcsph": default, "isph": strained}
+    assert scenes.preset("cavity_re100").capacity("neighbor_capacity", "wcsph") == strained
+    assert scenes.preset("cavity_re100").capacity("neighbor_capacity", "isph") == default
+    assert scenes.preset("dam_break").neighbor_capacity == default
+    small = scenes.apply_overrides(tg, {"dx": "0.1"})
+    for method, want in (("wcsph", (strained, default)), ("isph", (default, strained))):
+        setup = scenes.build(small, method=method)
+        assert setup.method == method and (setup.neighbor_capacity, setup.cell_capacity) == want
+        search = setup.neighbor_search(format="sparse")
+        assert (search.capacity_multiplier, search.cell_capacity_multiplier, search.format) == (*want, "sparse")
+    setup = scenes.build(scenes.apply_overrides(small, {"neighbor_capacity": "1.3"}))
     search = setup.neighbor_search(format="sparse")
-    assert (search.capacity_multiplier, search.cell_capacity_multiplier, search.format) == (1.3, 1.6, "sparse")
+    assert (search.capacity_multiplier, search.cell_capacity_multiplier) == (1.3, default)  # wcsph's cell list
+    table = scenes.apply_overrides(small, {"cell_capacity": "{isph = 2, wcsph = 1.5}"})
+    assert table.cell_capacity == {"wcsph": 1.5, "isph": 2.0}
+    assert scenes.scene_from_dict(scenes.scene_to_dict(table)) == table  # checkpoints and summaries round-trip
+    with pytest.raises(ValueError, match=r"method='isph'.*built for method='wcsph'"):
+        driver.simulate(setup, method="isph", t_end=0.01)

@@ -234,7 +234,7 @@ DEFAULT_FORMAT = {"wcsph": "dense", "isph": "dense"}
 
 def simulate(
     setup: Setup,
-    method: str = "wcsph",
+    method: str | None = None,
     t_end: float | None = None,
     frame_interval: float | None = None,
     neighbor_format: str | None = None,
@@ -259,7 +259,9 @@ def simulate(
 
     Args:
         setup: from :func:`vsph_jax.scenes.build`.
-        method: ``"wcsph"`` (explicit, eq. 10) or ``"isph"`` (the projection).
+        method: ``"wcsph"`` (explicit, eq. 10) or ``"isph"`` (the projection); None (default): the one the setup
+            was built for (``scenes.build(..., method=...)``: its skin, volumetric term and capacities); another is
+            refused.
         t_end, frame_interval: override the scene's.
         neighbor_format: ``"dense"`` or ``"sparse"``; default: the checkpoint's when resuming, else
             :data:`DEFAULT_FORMAT` of the method (dense for both: README, "Benchmarks").
@@ -300,8 +302,12 @@ def simulate(
         SimulationError: a fault or an unrecoverable neighbour-list overflow.
     """
     scene = setup.scene
+    method = setup.method if method is None else method
     if method not in METHODS:
         raise ValueError(f"method={method!r} is not known; allowed: {METHODS}")
+    if method != setup.method:
+        raise ValueError(f"method={method!r}: the setup was built for method={setup.method!r} (its skin, volumetric "
+                         f"term and neighbour capacities differ); build it with scenes.build(..., method={method!r})")
     t_end = scene.t_end if t_end is None else float(t_end)
     if not (math.isfinite(t_end) and t_end > 0):
         raise ValueError(f"t_end={t_end!r} is invalid; expected a finite number > 0")
@@ -468,9 +474,9 @@ def simulate(
             nb = search.allocate(s.position, extra_capacity=grow)
             log.warning("neighbour list overflowed (%s) in the chunk from step %d (t = %.6g); reallocated "
                         "(capacity %d -> %d) and redid the chunk, compiled anew (larger scene fields "
-                        "neighbor_capacity, now %g, for the slots, cell_capacity, now %g, for the cell list avoid "
-                        "it)", overflow_reason(new_nb) or "capacity", int(s.step), float(s.time), capacity,
-                        int(np.shape(nb.idx)[-1]), setup.scene.neighbor_capacity, setup.scene.cell_capacity)
+                        "neighbor_capacity, now %g for %s, for the slots, cell_capacity, now %g, for the cell list "
+                        "avoid it)", overflow_reason(new_nb) or "capacity", int(s.step), float(s.time), capacity,
+                        int(np.shape(nb.idx)[-1]), setup.neighbor_capacity, method, setup.cell_capacity)
 
     def energy_fault(stats):
         if energy_tolerance is None:

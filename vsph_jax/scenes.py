@@ -24,6 +24,7 @@ import itertools
 import json
 import math
 import tomllib
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import jax.numpy as jnp
@@ -59,7 +60,7 @@ H_FACTOR_RANGE = (1.0, 2.0)  # h/dx allowed for both kernels (support 2h)
 
 # The neighbour list's slots (neighbor_capacity) and its cell list's (cell_capacity) over the largest count at
 # allocation, in the presets whose flow strains the starting lattice (the Taylor-Green vortex, the lid-driven
-# cavities). On a lattice the count within cutoff + skin is a lattice number and a cell aligned with the cells holds
+# cavities), per method: each field is a number or a table {wcsph = .., isph = ..}. On a lattice the count within cutoff + skin is a lattice number and a cell aligned with the cells holds
 # a square of particles; strained, a new shell of neighbours comes within reach, a cell gains a row, and both counts
 # rise by more than jax-md's default 25 %. Measured (2026-12-20, float32): the explicit scheme's slots, 30 for 24
 # neighbours, overflowed at t = 0.1 in the Taylor-Green vortex and at t = 0.17 in the Re = 100 cavity (the driver
@@ -67,8 +68,14 @@ H_FACTOR_RANGE = (1.0, 2.0)  # h/dx allowed for both kernels (support 2h)
 # 31 for 25 a cell, in its first chunk at 50 x 50. Each overflow costs a reallocation and a recompilation of the
 # chunk (that 50 x 50 projection run to t = 2 in examples/validate_taylor_green.py, 2026-12-21: 34.0 s with the
 # reallocation against 19.7 and 16.3 s without). The slots are paid in every pair sum, the cell list only in a
-# rebuild: the projection needs no more than 1.25 slots here (README, "Your own scene from a TOML file").
+# rebuild: the projection needs no more than 1.25 slots here (README, "Your own scene from a TOML file"). Each method
+# pays for the other's head room if the two share one number (2026-12-21: the explicit step 1.1-1.57x slower on a
+# lattice with 1.6 slots; the projection's Taylor-Green 100 x 100 run to t = 2 69.3 / 73.7 s against 57.4 / 60.0 s),
+# hence the per-method tables of the presets.
 CAPACITY_STRAINED = 1.6
+CAPACITY_DEFAULT = 1.25  # jax-md's
+METHODS = ("wcsph", "isph")
+CAPACITY_FIELDS = ("neighbor_capacity", "cell_capacity")
 
 
 class SceneError(ValueError):
@@ -112,12 +119,22 @@ class Scene:
     pressure_stabilization: float = STABILIZATION
     shifting: float = 0.0
     shifting_scale: str = "step"
-    neighbor_capacity: float = 1.25
-    cell_capacity: float = 1.25
+    neighbor_capacity: float | dict = CAPACITY_DEFAULT  # a number, or one per method: {"wcsph": .., "isph": ..}
+    cell_capacity: float | dict = CAPACITY_DEFAULT
     perturbation: float = 0.0
 
     def __post_init__(self):
         _validate(self)
+
+    def capacity(self, field_name: str, method: str) -> float:
+        """``neighbor_capacity`` or ``cell_capacity`` for ``method`` (``"wcsph"`` or ``"isph"``): the number, or the
+        method's entry of a per-method table."""
+        if field_name not in CAPACITY_FIELDS:
+            raise ValueError(f"capacity: field_name={field_name!r}; allowed: {CAPACITY_FIELDS}")
+        if method not in METHODS:
+            raise ValueError(f"capacity: method={method!r}; allowed: {METHODS}")
+        value = getattr(self, field_name)
+        return float(value[method]) if isinstance(value, dict) else float(value)
 
     @property
     def h(self) -> float:
@@ -207,8 +224,16 @@ def _validate(s: Scene):
             _fail(n, fname, v, "expected a finite number >= 0")
     for fname, what in (("neighbor_capacity", "a particle's neighbour slots"), ("cell_capacity", "a cell's slots")):
         v = getattr(s, fname)
-        if not _finite_number(v) or not 1.0 <= v <= 4.0:
-            _fail(n, fname, v, f"expected a number in [1, 4] ({what} over the largest count at allocation)")
+        allowed = f"a number in [1, 4] ({what} over the largest count at allocation)"
+        if isinstance(v, Mapping):
+            if set(v) != set(METHODS):
+                _fail(n, fname, dict(v), f"expected {allowed}, or a table with one such number for each of {METHODS}")
+            for method in METHODS:
+                if not _finite_number(v[method]) or not 1.0 <= v[method] <= 4.0:
+                    _fail(n, f"{fname}.{method}", v[method], f"expected {allowed}")
+            object.__setattr__(s, fname, {method: float(v[method]) for method in METHODS})  # a copy, in METHODS order
+        elif not _finite_number(v) or not 1.0 <= v <= 4.0:
+            _fail(n, fname, v, f"expected {allowed}, or a table with one such number for each of {METHODS}")
     if not _finite_number(s.pressure_stabilization) or not 0 <= s.pressure_stabilization <= 1:
         _fail(n, "pressure_stabilization", s.pressure_stabilization,
               "expected a number in [0, 1] (the projection's compact-Laplacian weight relative to diag(A))")
@@ -292,7 +317,8 @@ def _presets() -> dict:
             name="taylor_green", dim=2, lower=(0.0, 0.0), upper=(1.0, 1.0), periodic=(True, True), dx=1.0 / 50,
             t_end=2.0, fluid_blocks=(((0.0, 0.0), (1.0, 1.0)),), walls="none", viscosity=0.01,
             reference_speed=1.0, allow_tension=True, initial_velocity="taylor_green", frame_interval=0.1,
-            neighbor_capacity=CAPACITY_STRAINED, cell_capacity=CAPACITY_STRAINED,
+            neighbor_capacity={"wcsph": CAPACITY_STRAINED, "isph": CAPACITY_DEFAULT},
+            cell_capacity={"wcsph": CAPACITY_DEFAULT, "isph": CAPACITY_STRAINED},
             description="Taylor-Green vortex, periodic unit box, U = 1, Re = 100",
         ),
         Scene(
@@ -305,13 +331,15 @@ def _presets() -> dict:
             name="cavity_re100", dim=2, lower=(0.0, 0.0), upper=(1.0, 1.0), periodic=(False, False), dx=1.0 / 50,
             t_end=10.0, fluid_blocks=(((0.0, 0.0), (1.0, 1.0)),), walls="box", viscosity=0.01,
             lid_velocity=(1.0, 0.0), reference_speed=1.0, allow_tension=True, frame_interval=0.5,
-            neighbor_capacity=CAPACITY_STRAINED, description="lid-driven cavity, unit box, lid speed 1, Re = 100",
+            neighbor_capacity={"wcsph": CAPACITY_STRAINED, "isph": CAPACITY_DEFAULT},
+            description="lid-driven cavity, unit box, lid speed 1, Re = 100",
         ),
         Scene(
             name="cavity_re1000", dim=2, lower=(0.0, 0.0), upper=(1.0, 1.0), periodic=(False, False), dx=1.0 / 50,
             t_end=30.0, fluid_blocks=(((0.0, 0.0), (1.0, 1.0)),), walls="box", viscosity=0.001,
             lid_velocity=(1.0, 0.0), reference_speed=1.0, allow_tension=True, frame_interval=1.0,
-            neighbor_capacity=CAPACITY_STRAINED, description="lid-driven cavity, unit box, lid speed 1, Re = 1000",
+            neighbor_capacity={"wcsph": CAPACITY_STRAINED, "isph": CAPACITY_DEFAULT},
+            description="lid-driven cavity, unit box, lid speed 1, Re = 1000",
         ),
     ]
     return {s.name: s for s in scenes}
@@ -352,10 +380,16 @@ def _coerce(scene: Scene, key: str, value):
         value = _tuplify(value)
     expected = type(current) if current is not None else None
     if key in ("dx", "t_end", "h_factor", "rest_density", "viscosity", "artificial_viscosity",
-               "reference_speed", "sound_speed_factor", "cfl", "dt", "frame_interval", "headroom", "neighbor_capacity",
-               "cell_capacity"):
+               "reference_speed", "sound_speed_factor", "cfl", "dt", "frame_interval", "headroom"):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise SceneError(f"scene key {key}={value!r} has the wrong type; expected a number")
+        return float(value)
+    if key in CAPACITY_FIELDS:  # a number, or a table of one per method (--set 'cell_capacity={wcsph=1.25, isph=1.6}')
+        if isinstance(value, dict):
+            return dict(value)  # its keys and numbers checked by the Scene
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise SceneError(f"scene key {key}={value!r} has the wrong type; expected a number or a table "
+                             f"{{wcsph = .., isph = ..}}")
         return float(value)
     if key == "dim":
         if isinstance(value, bool) or not isinstance(value, int):
@@ -459,14 +493,25 @@ class Setup:
     n_fluid: int
     n_wall: int
     extras: dict = field(default_factory=dict)
+    method: str = "wcsph"  # what it was built for (its skin, its volumetric term, its capacities)
+
+    @property
+    def neighbor_capacity(self) -> float:
+        """The scene's ``neighbor_capacity`` for this setup's method."""
+        return self.scene.capacity("neighbor_capacity", self.method)
+
+    @property
+    def cell_capacity(self) -> float:
+        """The scene's ``cell_capacity`` for this setup's method."""
+        return self.scene.capacity("cell_capacity", self.method)
 
     def neighbor_search(self, format: str = "dense", space=None) -> NeighborSearch:
-        """The scene's neighbour search: pairs within ``cutoff + skin``, with the scene's head room
-        (``neighbor_capacity`` for each particle's slots, ``cell_capacity`` for the cell list), in ``space``
-        (default the built system's; the driver passes a caller's own system's)."""
+        """The scene's neighbour search: pairs within ``cutoff + skin``, with the scene's head room for this
+        setup's method (``neighbor_capacity`` for each particle's slots, ``cell_capacity`` for the cell list), in
+        ``space`` (default the built system's; the driver passes a caller's own system's)."""
         return neighbor_search(self.system.space if space is None else space, self.cutoff, self.skin, format=format,
-                               capacity_multiplier=self.scene.neighbor_capacity,
-                               cell_capacity_multiplier=self.scene.cell_capacity)
+                               capacity_multiplier=self.neighbor_capacity,
+                               cell_capacity_multiplier=self.cell_capacity)
 
     def wall_bounds(self) -> tuple[np.ndarray, np.ndarray, float]:
         """(lower, upper, top): where a fluid particle has crossed a wall.
@@ -807,4 +852,4 @@ def build_from_particles(scene: Scene, fluid_position, fluid_velocity, wall_posi
     excluded = "advective" if method == "wcsph" else "acoustic"
     dt = scene.dt if scene.dt is not None else min(v for k, v in limits.items() if v is not None and k != excluded)
     return Setup(scene=scene, system=system, state=state, cutoff=cutoff, skin=skin, dt=float(dt),
-                 dt_limits=limits, n_fluid=n_f, n_wall=n_w)
+                 dt_limits=limits, n_fluid=n_f, n_wall=n_w, method=method)
