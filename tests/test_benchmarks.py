@@ -76,4 +76,5 @@ def test_small_benchmark_writes_its_figures(bench, tmp_path, what):
     assert bench.main([what, "--small", "--methods", "wcsph", "--out", str(tmp_path)]) == 0
     report = json.loads((tmp_path / f"bench_{what}.json").read_text())
     assert report["runs"] and all(r["method"] == "wcsph" for r in report["runs"])
+    assert all(r["neighbor"]["reallocations"] >= 0 for r in report["runs"] if r["failure"] is None)
     assert (tmp_path / f"bench_{what}.png").stat().st_size > 1000

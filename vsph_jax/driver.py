@@ -305,9 +305,6 @@ def simulate(
     method = setup.method if method is None else method
     if method not in METHODS:
         raise ValueError(f"method={method!r} is not known; allowed: {METHODS}")
-    if method != setup.method:
-        raise ValueError(f"method={method!r}: the setup was built for method={setup.method!r} (its skin, volumetric "
-                         f"term and neighbour capacities differ); build it with scenes.build(..., method={method!r})")
     t_end = scene.t_end if t_end is None else float(t_end)
     if not (math.isfinite(t_end) and t_end > 0):
         raise ValueError(f"t_end={t_end!r} is invalid; expected a finite number > 0")
@@ -342,7 +339,10 @@ def simulate(
     if energy_tolerance is not None:
         config["energy_tolerance"] = float(energy_tolerance)
     if resume is not None:
-        resume.check_matches(config)
+        resume.check_matches(config)  # first: a checkpoint of the other method says so in its own words
+    if method != setup.method:
+        raise ValueError(f"method={method!r}: the setup was built for method={setup.method!r} (its skin, volumetric "
+                         f"term and neighbour capacities differ); build it with scenes.build(..., method={method!r})")
     search = setup.neighbor_search(neighbor_format, space=system.space)
     if method == "isph":
         from .projection import check_model
