@@ -92,6 +92,7 @@ class Problem:
                                           init_fn=init_fn)
         self.nbrs = rollout.allocate_for(self.rollout_fn, self.state, self.system, self.dt, self.search,
                                          check_solver=False)
+        self.rollout_jit = jax.jit(self.rollout_fn)  # the program allocate_for's run compiled (jit shares its cache)
         self.grad = jax.jit(jax.grad(self.loss_fn))
 
     def loss_fn(self, values):
@@ -99,14 +100,10 @@ class Problem:
         return loss_of(self.rollout_fn(state, self.nbrs, system, self.dt))
 
     def loss(self, values):
-        """loss_fn's value through the rollout that allocate_for compiled (jax.jit of the same function: one
-        compile fewer than jax.jit(loss_fn)); the parameters are applied outside it."""
+        """loss_fn's value through the rollout that allocate_for compiled (one compile fewer than
+        jax.jit(loss_fn)); the parameters are applied outside it."""
         state, system = inverse.apply(self.params, values, self.state, self.system)
-        return loss_of(_compiled(self.rollout_fn)(state, self.nbrs, system, self.dt))
-
-
-def _compiled(fn):
-    return jax.jit(fn)  # jax.jit of one function shares its traces and compiled programs
+        return loss_of(self.rollout_jit(state, self.nbrs, system, self.dt))
 
 
 @pytest.fixture(scope="session")

@@ -55,11 +55,10 @@ from .explicit import central_difference
 from .lagrangian import System, density, pressure
 from .neighbors import FORMATS, NeighborSearch, format_of, overflow_reason, pairs_of, restore, snapshot
 from .particles import State
-from .scenes import Setup, scene_to_dict
+from .scenes import METHODS, Setup, scene_to_dict
 
 __all__ = ["SimulationError", "RunResult", "simulate", "plan_steps", "METHODS", "run_config"]
 
-METHODS = ("wcsph", "isph")
 MAX_REALLOCATIONS = 4  # per chunk; jax-md's extra capacity also grows the cell list, so unbounded growth can exhaust memory
 log = logging.getLogger("vsph_jax")
 

@@ -59,23 +59,25 @@ H_FACTOR_RANGE = (1.0, 2.0)  # h/dx allowed for both kernels (support 2h)
 
 
 # The neighbour list's slots (neighbor_capacity) and its cell list's (cell_capacity) over the largest count at
-# allocation, in the presets whose flow strains the starting lattice (the Taylor-Green vortex, the lid-driven
-# cavities), per method: each field is a number or a table {wcsph = .., isph = ..}. On a lattice the count within cutoff + skin is a lattice number and a cell aligned with the cells holds
-# a square of particles; strained, a new shell of neighbours comes within reach, a cell gains a row, and both counts
-# rise by more than jax-md's default 25 %. Measured (2026-12-20, float32): the explicit scheme's slots, 30 for 24
-# neighbours, overflowed at t = 0.1 in the Taylor-Green vortex and at t = 0.17 in the Re = 100 cavity (the driver
-# reallocated 43-44); the projection's Taylor-Green record (wendland_c2, h = 1.85 dx) overflowed its cell list,
-# 31 for 25 a cell, in its first chunk at 50 x 50. Each overflow costs a reallocation and a recompilation of the
-# chunk (that 50 x 50 projection run to t = 2 in examples/validate_taylor_green.py, 2026-12-21: 34.0 s with the
-# reallocation against 19.7 and 16.3 s without). The slots are paid in every pair sum, the cell list only in a
-# rebuild: the projection needs no more than 1.25 slots here (README, "Your own scene from a TOML file"). Each method
-# pays for the other's head room if the two share one number (2026-12-21: the explicit step 1.1-1.57x slower on a
-# lattice with 1.6 slots; the projection's Taylor-Green 100 x 100 run to t = 2 69.3 / 73.7 s against 57.4 / 60.0 s),
-# hence the per-method tables of the presets.
+# allocation, in the presets whose flow strains the starting lattice (the Taylor-Green vortex, the lid-driven cavities),
+# per method: each field is a number or a table {wcsph = .., isph = ..}. On a lattice the count within cutoff + skin is
+# a lattice number and a cell aligned with the cells holds a square of particles; strained, a new shell of neighbours
+# comes within reach, a cell gains a row, and both counts rise by more than jax-md's default 25 %. Measured (2026-12-20,
+# float32): the explicit scheme's slots, 30 for 24 neighbours, overflowed at t = 0.1 in the Taylor-Green vortex and at t
+# = 0.17 in the Re = 100 cavity (the driver reallocated 43-44); the projection's Taylor-Green record (wendland_c2, h =
+# 1.85 dx) overflowed its cell list, 31 for 25 a cell, in its first chunk at 50 x 50. Each overflow costs a reallocation
+# and a recompilation of the chunk (that 50 x 50 projection run to t = 2 in examples/validate_taylor_green.py,
+# 2026-12-21: 34.0 s with the reallocation against 19.7 and 16.3 s without). The slots are paid in every pair sum, the
+# cell list only in a rebuild: the projection needs no more than 1.25 slots here (README, "Your own scene from a TOML
+# file"). Each method pays for the other's head room if the two share one number (2026-12-21: the explicit step
+# 1.1-1.57x slower on a lattice with 1.6 slots; the projection's Taylor-Green 100 x 100 run to t = 2 69.3 / 73.7 s
+# against 57.4 / 60.0 s), hence the per-method tables of the presets.
 CAPACITY_STRAINED = 1.6
 CAPACITY_DEFAULT = 1.25  # jax-md's
 METHODS = ("wcsph", "isph")
 CAPACITY_FIELDS = ("neighbor_capacity", "cell_capacity")
+# the explicit scheme's slots strained, the projection's at the default (the Taylor-Green vortex, the cavities)
+_SLOTS_STRAINED_EXPLICIT = {"wcsph": CAPACITY_STRAINED, "isph": CAPACITY_DEFAULT}
 
 
 class SceneError(ValueError):
@@ -317,7 +319,7 @@ def _presets() -> dict:
             name="taylor_green", dim=2, lower=(0.0, 0.0), upper=(1.0, 1.0), periodic=(True, True), dx=1.0 / 50,
             t_end=2.0, fluid_blocks=(((0.0, 0.0), (1.0, 1.0)),), walls="none", viscosity=0.01,
             reference_speed=1.0, allow_tension=True, initial_velocity="taylor_green", frame_interval=0.1,
-            neighbor_capacity={"wcsph": CAPACITY_STRAINED, "isph": CAPACITY_DEFAULT},
+            neighbor_capacity=_SLOTS_STRAINED_EXPLICIT,
             cell_capacity={"wcsph": CAPACITY_DEFAULT, "isph": CAPACITY_STRAINED},
             description="Taylor-Green vortex, periodic unit box, U = 1, Re = 100",
         ),
@@ -331,14 +333,14 @@ def _presets() -> dict:
             name="cavity_re100", dim=2, lower=(0.0, 0.0), upper=(1.0, 1.0), periodic=(False, False), dx=1.0 / 50,
             t_end=10.0, fluid_blocks=(((0.0, 0.0), (1.0, 1.0)),), walls="box", viscosity=0.01,
             lid_velocity=(1.0, 0.0), reference_speed=1.0, allow_tension=True, frame_interval=0.5,
-            neighbor_capacity={"wcsph": CAPACITY_STRAINED, "isph": CAPACITY_DEFAULT},
+            neighbor_capacity=_SLOTS_STRAINED_EXPLICIT,
             description="lid-driven cavity, unit box, lid speed 1, Re = 100",
         ),
         Scene(
             name="cavity_re1000", dim=2, lower=(0.0, 0.0), upper=(1.0, 1.0), periodic=(False, False), dx=1.0 / 50,
             t_end=30.0, fluid_blocks=(((0.0, 0.0), (1.0, 1.0)),), walls="box", viscosity=0.001,
             lid_velocity=(1.0, 0.0), reference_speed=1.0, allow_tension=True, frame_interval=1.0,
-            neighbor_capacity={"wcsph": CAPACITY_STRAINED, "isph": CAPACITY_DEFAULT},
+            neighbor_capacity=_SLOTS_STRAINED_EXPLICIT,
             description="lid-driven cavity, unit box, lid speed 1, Re = 1000",
         ),
     ]
@@ -749,7 +751,7 @@ def build_from_particles(scene: Scene, fluid_position, fluid_velocity, wall_posi
         wall_position, wall_velocity: arrays (Nw, d) of boundary particles (optional).
         method: ``"wcsph"`` or ``"isph"`` (see :func:`build`).
     """
-    if method not in ("wcsph", "isph"):
+    if method not in METHODS:
         _fail(scene.name, "method", method, "allowed: 'wcsph', 'isph'")
     d = scene.dim
     fluid_position = np.asarray(fluid_position, np.float64).reshape(-1, d)
