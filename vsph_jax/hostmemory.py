@@ -23,9 +23,13 @@ the whole 130 MiB temporary buffer at each call, and 115,800 per 3-step chunk at
 Measured the same day (the same runs, in turn): no page faults per call at 56,498 and 210,158 particles,
 and a WCSPH particle-step 0.71 -> 0.62 us and 0.92 -> 0.77 us (median over the samples); at 1,058 and
 12,443 particles, where the working set stays in blocks below the threshold, no change (0.52 / 0.53 us,
-bimodal 0.5-0.8 / 0.50 us). The price: the process keeps its peak memory until it exits (its resident size
-never falls back), which a simulation or benchmark process does not mind; a long-lived process that runs one
-large job and then small ones may prefer to leave this off.
+bimodal 0.5-0.8 / 0.50 us). The heap still grows a few times in a process's first calls before it
+holds enough free blocks (presumably a freed temporary is not free yet, or is split, when the next call asks),
+and those calls fault their new pages in: measured 2026-12-22 with a 64 MiB temporary, 1 to 7 of a process's
+first 30 or 60 calls (40 processes, median 3.5; the latest at call 56; ``tests/test_hostmemory.py``). The price:
+the process keeps its peak memory until it exits (its resident size never falls back), which a simulation or
+benchmark process does not mind; a long-lived process that runs one large job and then small ones may prefer to
+leave this off.
 """
 from __future__ import annotations
 
