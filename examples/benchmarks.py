@@ -163,7 +163,7 @@ def run_case(case: str, method: str, resolution, factor: float, t_end: float, dt
         out.update(steps=steps, run_time_s=summary["run_time_s"], compile_time_s=summary["compile_time_s"],
                    dt=summary["dt"], dt_min=summary["dt_min"], factor_effective=mean_dt / base_dt,
                    adaptive_retries=summary["faults"]["adaptive_retries"],
-                   neighbor=summary.get("neighbor"))  # capacity and reallocations: a reallocation recompiles a chunk
+                   neighbor=summary["neighbor"])  # capacity and reallocations: a reallocation recompiles a chunk
     return out
 
 

@@ -44,7 +44,7 @@ def _probe(keep: str):
 def test_freed_buffers_are_kept_and_not_faulted_in_again():
     """Off (VSPH_KEEP_FREED_MEMORY=0), each call faults the 64 MiB temporary in again (measured 2026-12-18:
     16,386 faults a call, one per 4 KiB page); on, most calls fault nothing new (measured 2026-12-22: a median of
-    0, and 1-7 of 30 or 60 calls that met fresh pages while the heap grew, never more)."""
+    0, and 1-7 of 30 or 60 calls that met fresh pages while the heap grew, in 40 processes)."""
     kept_off, fresh_off, median_off = _probe("0")
     kept_on, fresh_on, median_on = _probe("1")
     assert not kept_off and kept_on

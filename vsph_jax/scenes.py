@@ -752,7 +752,7 @@ def build_from_particles(scene: Scene, fluid_position, fluid_velocity, wall_posi
         method: ``"wcsph"`` or ``"isph"`` (see :func:`build`).
     """
     if method not in METHODS:
-        _fail(scene.name, "method", method, "allowed: 'wcsph', 'isph'")
+        _fail(scene.name, "method", method, "allowed: " + ", ".join(map(repr, METHODS)))
     d = scene.dim
     fluid_position = np.asarray(fluid_position, np.float64).reshape(-1, d)
     fluid_velocity = np.asarray(fluid_velocity, np.float64).reshape(-1, d)
