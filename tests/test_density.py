@@ -11,7 +11,7 @@ import pytest
 from vsph_jax import boundaries
 from vsph_jax.density import density_jacobian, density_rate, pair_geometry, summation_density, support_pairs
 from vsph_jax.kernels import CubicSpline, WendlandC2
-from vsph_jax.neighbors import did_overflow, make_space, neighbor_search, pairs_of
+from vsph_jax.neighbors import did_overflow, make_space, neighbor_search, overflow_reason, pairs_of
 
 import reference
 
@@ -183,8 +183,6 @@ def test_cell_capacity_is_its_own_multiplier_and_overflows_are_named():
     """neighbor_search's two head rooms: the cell multiplier sizes the cell list and leaves each particle's slots
     alone; overflow_reason names which of the two a list ran out of (the driver's warning says which scene field to
     raise), and neither a valid list nor a bad multiplier passes silently."""
-    from vsph_jax.neighbors import overflow_reason
-
     pos = jnp.asarray(boundaries.lattice([0.0, 0.0], [1.0, 1.0], 1.0 / 12))
     space = make_space([0.0, 0.0], [1.0, 1.0], [True, True], margin=0.0)
     h = 1.3 / 12
@@ -206,6 +204,47 @@ def test_cell_capacity_is_its_own_multiplier_and_overflows_are_named():
     for name in ("capacity_multiplier", "cell_capacity_multiplier"):
         with pytest.raises(ValueError, match=f"{name}=0.5"):
             neighbor_search(space, 2 * h, 0.3 * h, **{name: 0.5})
+
+
+def test_reallocation_grows_only_what_ran_out():
+    """NeighborSearch.reallocate (the driver's rule after an overflow): a cell-list overflow grows the cell list to a
+    strained lattice's count, (round(k^(1/d)) + tries)^d for the fullest cell's k, and keeps the slots; a slots
+    overflow grows the slots by tries x a quarter (at least 4) and keeps the cell list; the new lists hold every pair
+    and do not overflow; a sparse list grows through jax-md's single extra capacity."""
+    pos = jnp.asarray(boundaries.lattice([0.0, 0.0], [1.0, 1.0], 1.0 / 12))
+    space = make_space([0.0, 0.0], [1.0, 1.0], [True, True], margin=0.0)
+    h = 1.3 / 12
+    search = neighbor_search(space, 2 * h, 0.3 * h)
+    internal = space.internal(pos)
+    plain = search.allocate(pos)
+    rebuild = jax.jit(search._rebuild_dense)
+    per_side = int(np.floor(1.0 / (search.cutoff + search.skin)))  # jax-md's cells: the box over whole cells
+    cell_of = np.floor(np.asarray(internal) * per_side).astype(int)
+    k = int(np.max(np.unique(cell_of[:, 0] * per_side + cell_of[:, 1], return_counts=True)[1]))  # the fullest cell
+
+    def pairs(nbrs):
+        idx = np.asarray(nbrs.idx)
+        return {(a, b) for a, row in enumerate(idx) for b in row if b < pos.shape[0]}
+
+    cut = rebuild(internal, dataclasses.replace(plain, cell_list_capacity=k - 1))
+    assert overflow_reason(cut).startswith("cell list")
+    for tries in (1, 2):
+        grown = search.reallocate(pos, cut, tries)
+        assert grown.cell_list_capacity == (round(k ** 0.5) + tries) ** 2 and grown.max_occupancy == plain.max_occupancy
+        assert not bool(did_overflow(grown)) and pairs(grown) == pairs(plain)
+    slots = int(np.max(np.sum(np.asarray(plain.idx) < pos.shape[0], axis=1))) - 2  # below the most pairs a particle has
+    short = rebuild(internal, dataclasses.replace(plain, idx=plain.idx[:, :slots], max_occupancy=slots))
+    assert overflow_reason(short).startswith("neighbour slots")
+    for tries in (1, 3):
+        grown = search.reallocate(pos, short, tries)
+        assert grown.max_occupancy == plain.max_occupancy + tries * max(4, slots // 4)
+        assert grown.cell_list_capacity == plain.cell_list_capacity
+        assert not bool(did_overflow(grown)) and pairs(grown) == pairs(plain)
+    sparse = neighbor_search(space, 2 * h, 0.3 * h, format="sparse")
+    small = sparse.allocate(pos)
+    assert sparse.reallocate(pos, small, 1).idx.shape[-1] > small.idx.shape[-1]
+    with pytest.raises(ValueError, match="tries=0"):
+        search.reallocate(pos, cut, 0)
 
 
 @pytest.mark.parametrize("fmt", ["dense", "sparse"])

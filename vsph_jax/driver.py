@@ -5,7 +5,8 @@ Contract:
       stacked :class:`~vsph_jax.diagnostics.StepStats` and
       :class:`~vsph_jax.diagnostics.Fault` values are checked on the host.
     * Neighbour-list overflow (``did_buffer_overflow``) is never ignored: the list is
-      reallocated from the chunk's *initial* positions with more capacity and the chunk
+      reallocated from the chunk's *initial* positions with more capacity (what ran out grows:
+      :meth:`~vsph_jax.neighbors.NeighborSearch.reallocate`) and the chunk
       is redone from its initial state, so the result equals a run that was allocated
       large from the start (``tests/test_explicit.py``). Each reallocation is logged (logger
       ``vsph_jax``, level WARNING) and counted in the summary; a chunk that still
@@ -59,7 +60,7 @@ from .scenes import METHODS, Setup, scene_to_dict
 
 __all__ = ["SimulationError", "RunResult", "simulate", "plan_steps", "METHODS", "run_config"]
 
-MAX_REALLOCATIONS = 4  # per chunk; jax-md's extra capacity also grows the cell list, so unbounded growth can exhaust memory
+MAX_REALLOCATIONS = 4  # per chunk; each grows the list (NeighborSearch.reallocate): unbounded growth could exhaust memory
 log = logging.getLogger("vsph_jax")
 
 
@@ -420,6 +421,7 @@ def simulate(
             "run_time_s": timing["run"],
             "steps_per_s": counters["steps"] / max(timing["run"], 1e-12),
             "neighbor": {"format": neighbor_format, "capacity": int(np.shape(final_nbrs.idx)[-1]),
+                         "cell_capacity": final_nbrs.cell_list_capacity,
                          "reallocations": counters["reallocations"], "skin": setup.skin, "cutoff": setup.cutoff},
             "faults": {"density_tolerance": float(tolerance), "energy_tolerance": energy_tolerance, "adaptive": adaptive,
                        "adaptive_retries": counters["retries"]},
@@ -465,17 +467,13 @@ def simulate(
                 raise SimulationError(
                     f"neighbour list still overflows after {MAX_REALLOCATIONS} reallocations of the same chunk "
                     f"(capacity {capacity})", int(s.step), float(s.time), last_good_state=s)
-            # jax-md's extra_capacity is per particle (a sparse list adds N times it, and the cell list
-            # grows by it too): grow by a quarter of the per-particle capacity. Passing the sparse
-            # list's total here once asked jax-md for 1e10 slots (Taylor-Green, projection, 50 x 50).
-            per_particle = capacity if format_of(nb) == "dense" else max(1, capacity // s.position.shape[0])
-            grow = tries * max(4, per_particle // 4)
-            nb = search.allocate(s.position, extra_capacity=grow)
+            nb = search.reallocate(s.position, new_nb, tries)  # grows what ran out (NeighborSearch.reallocate)
             log.warning("neighbour list overflowed (%s) in the chunk from step %d (t = %.6g); reallocated "
-                        "(capacity %d -> %d) and redid the chunk, compiled anew (larger scene fields "
-                        "neighbor_capacity, now %g for %s, for the slots, cell_capacity, now %g, for the cell list "
-                        "avoid it)", overflow_reason(new_nb) or "capacity", int(s.step), float(s.time), capacity,
-                        int(np.shape(nb.idx)[-1]), setup.neighbor_capacity, method, setup.cell_capacity)
+                        "(slots %d -> %d, cell list %s -> %s a cell) and redid the chunk, compiled anew (larger "
+                        "scene fields neighbor_capacity, now %g for %s, for the slots, cell_capacity, now %g, for "
+                        "the cell list avoid it)", overflow_reason(new_nb) or "capacity", int(s.step), float(s.time),
+                        capacity, int(np.shape(nb.idx)[-1]), new_nb.cell_list_capacity, nb.cell_list_capacity,
+                        setup.neighbor_capacity, method, setup.cell_capacity)
 
     def energy_fault(stats):
         if energy_tolerance is None:

@@ -416,7 +416,50 @@ class NeighborSearch(eqx.Module):
         with jax.numpy_rank_promotion("allow"):  # jax-md relies on implicit rank promotion
             return self._fns.allocate(internal, extra_capacity=extra_capacity)
 
-    def _allocate_dense(self, internal: jax.Array, extra_capacity: int) -> NeighborList:
+    def reallocate(self, position: jax.Array, overflowed: NeighborList, tries: int) -> NeighborList:
+        r"""A list with more room than ``overflowed``, which ran out, allocated at ``position`` (not jittable).
+
+        ``tries`` counts the reallocations of the same work (1, 2, ...): each grows more. The driver calls it
+        after a chunk overflowed, with the list the chunk returned (its error bits say what ran out) and the
+        chunk's initial positions.
+
+        A dense list with a cell list grows only what ran out; the other capacity is kept. The slots, paid
+        in every pair sum: the larger of the count at ``position`` times the multiplier and the old slots,
+        plus ``tries`` times a quarter of the old (at least 4). The cell list, paid only in a rebuild: a strained
+        lattice's count, :math:`(\mathrm{round}(k^{1/d}) + \mathrm{tries})^d` for the fullest cell's count k
+        at ``position``, and at least one more than before. A cell that holds an :math:`m^d` block of a lattice
+        gains a row in each direction when the flow stretches it (Taylor-Green at 30 per side, cells of
+        exactly 3 dx: 9 a cell at allocation, 11 and 14 overflowed, 16 held; the projection's 50 x 50 record,
+        25: 31 overflowed, 40 held), so one reallocation usually suffices; a fixed multiplier would have to be
+        that large in every scene and rebuild (1.24-1.43 times a rebuild, README "Benchmarks"). Growing the
+        slots for a cell-list overflow, as jax-md's single extra capacity does, makes every later pair sum
+        pay for it. A list whose cell list overflowed counted its pairs short: they are counted afresh with
+        the new cell list.
+
+        jax-md's own lists (sparse, or a box too small for a cell list) take jax-md's single extra capacity,
+        per particle, which grows both: a quarter of the per-particle slots (at least 4) times ``tries``
+        (the sparse list's total once asked jax-md for 1e10 slots: Taylor-Green, projection, 50 x 50).
+        """
+        if tries < 1:
+            raise ValueError(f"reallocate: tries counts from 1, got tries={tries!r}")
+        old = int(np.shape(overflowed.idx)[-1])
+        if not (self.format == "dense" and self.cell_list):
+            per_particle = old if self.format == "dense" else max(1, old // position.shape[0])
+            return self.allocate(position, extra_capacity=tries * max(4, per_particle // 4))
+        partition, _ = _jax_md()
+        pec = partition.PartitionErrorCode
+        code = int(np.bitwise_or.reduce(np.ravel(np.asarray(overflowed.error.code))))
+        cells = overflowed.cell_list_capacity
+        if code & int(pec.CELL_LIST_OVERFLOW):
+            _, filling, _, _ = _dense_allocator(self)
+            internal = self.space.internal(position)
+            k, d = int(filling(internal)), internal.shape[1]
+            cells = max(cells + 1, (int(round(k ** (1.0 / d))) + tries) ** d)
+        extra = tries * max(4, old // 4) if code & int(pec.NEIGHBOR_LIST_OVERFLOW) else 0
+        return self._allocate_dense(self.space.internal(position), extra, cell_capacity=cells, min_slots=old)
+
+    def _allocate_dense(self, internal: jax.Array, extra_capacity: int, cell_capacity: int | None = None,
+                        min_slots: int = 0) -> NeighborList:
         """jax-md's dense allocation with its cell list, in three compiled functions instead of op by op.
 
         jax-md allocates eagerly: each of its operations is compiled on its own the first time it meets a
@@ -431,10 +474,11 @@ class NeighborSearch(eqx.Module):
         partition, _ = _jax_md()
         n = internal.shape[0]
         cl_fn, filling, occupancy, rebuild = _dense_allocator(self)
-        cell_capacity = int(int(filling(internal)) * self.cell_capacity_multiplier) + extra_capacity
+        if cell_capacity is None:
+            cell_capacity = int(int(filling(internal)) * self.cell_capacity_multiplier) + extra_capacity
         candidates = 3 ** internal.shape[1] * cell_capacity
         occupied = int(occupancy(internal, cell_capacity))
-        slots = min(int(occupied * self.capacity_multiplier + extra_capacity), candidates, n - 1)
+        slots = min(max(int(occupied * self.capacity_multiplier), min_slots) + extra_capacity, candidates, n - 1)
         template = partition.NeighborList(
             jnp.full((n, slots), n, jnp.int32), internal, partition.PartitionError(jnp.zeros((), jnp.uint8)),
             cell_capacity, slots, partition.NeighborListFormat.Dense, self.cutoff + self.skin, cl_fn, self._fns.update)

@@ -72,6 +72,10 @@ H_FACTOR_RANGE = (1.0, 2.0)  # h/dx allowed for both kernels (support 2h)
 # file"). Each method pays for the other's head room if the two share one number (2026-12-21: the explicit step
 # 1.1-1.57x slower on a lattice with 1.6 slots; the projection's Taylor-Green 100 x 100 run to t = 2 69.3 / 73.7 s
 # against 57.4 / 60.0 s), hence the per-method tables of the presets.
+# A reallocation grows only what ran out (NeighborSearch.reallocate, 2026-12-22): that 50 x 50 projection run to t = 2
+# with cell_capacity = 1.25 grew its cell list 31 -> 36 a cell and kept its 85 slots, where jax-md's single extra
+# capacity had grown the slots to 106 too: run time 1.98 / 2.61 s against 2.71 / 2.84 s (two processes each, in turn;
+# the two compiles, about 8.7 s, the larger part of either run).
 CAPACITY_STRAINED = 1.6
 CAPACITY_DEFAULT = 1.25  # jax-md's
 METHODS = ("wcsph", "isph")
