@@ -210,7 +210,8 @@ def test_reallocation_grows_only_what_ran_out():
     """NeighborSearch.reallocate (the driver's rule after an overflow): a cell-list overflow grows the cell list to a
     strained lattice's count, (round(k^(1/d)) + tries)^d for the fullest cell's k, and keeps the slots; a slots
     overflow grows the slots by tries x a quarter (at least 4) and keeps the cell list; the new lists hold every pair
-    and do not overflow; a sparse list grows through jax-md's single extra capacity."""
+    and do not overflow; an overflow the list's bits do not show grows the slots; a sparse list grows through jax-md's
+    single extra capacity."""
     pos = jnp.asarray(boundaries.lattice([0.0, 0.0], [1.0, 1.0], 1.0 / 12))
     space = make_space([0.0, 0.0], [1.0, 1.0], [True, True], margin=0.0)
     h = 1.3 / 12
@@ -240,6 +241,10 @@ def test_reallocation_grows_only_what_ran_out():
         assert grown.max_occupancy == plain.max_occupancy + tries * max(4, slots // 4)
         assert grown.cell_list_capacity == plain.cell_list_capacity
         assert not bool(did_overflow(grown)) and pairs(grown) == pairs(plain)
+    # an overflow the list's bits do not show (the projection's support selection, sized from the slots): the slots
+    grown = search.reallocate(pos, plain, 1)
+    assert grown.max_occupancy == plain.max_occupancy + max(4, plain.max_occupancy // 4)
+    assert grown.cell_list_capacity == plain.cell_list_capacity
     sparse = neighbor_search(space, 2 * h, 0.3 * h, format="sparse")
     small = sparse.allocate(pos)
     assert sparse.reallocate(pos, small, 1).idx.shape[-1] > small.idx.shape[-1]

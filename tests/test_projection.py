@@ -402,6 +402,13 @@ def test_step_reports_an_overflow_of_the_support_pairs(monkeypatch):
     init, step = fractional_step(search, **scene.projection_options)
     state, _ = jax.jit(init)(setup.state, nbrs, system, dt)
     assert bool(jax.jit(step)(state, nbrs, system, dt)[2].overflow)
+    # the driver: the selection's overflow sets no bit of the list's, and its reallocation grows the slots, from
+    # which the selection's capacity follows (NeighborSearch.reallocate), so the run goes on
+    real, first = support_capacity, int(nbrs.idx.shape[1])
+    monkeypatch.setattr(projection_module, "support_capacity",
+                        lambda slots, *args, **kwargs: real(slots, *args, **kwargs) if slots > first else 1)
+    result = driver.simulate(setup, method="isph", t_end=4 * setup.dt, frame_interval=2 * setup.dt, progress=False)
+    assert result.summary["neighbor"]["reallocations"] == 1 and result.summary["neighbor"]["capacity"] > first
     monkeypatch.undo()
     tiny = scenes.apply_overrides(dataclasses.replace(scenes.preset("taylor_green"), dx=0.2), {"projection": "standard"})
     setup = scenes.build(tiny, dtype=jnp.float64, method="isph")

@@ -434,7 +434,9 @@ class NeighborSearch(eqx.Module):
         that large in every scene and rebuild (1.24-1.43 times a rebuild, README "Benchmarks"). Growing the
         slots for a cell-list overflow, as jax-md's single extra capacity does, makes every later pair sum
         pay for it. A list whose cell list overflowed counted its pairs short: they are counted afresh with
-        the new cell list.
+        the new cell list. An overflow that the list's error bits do not show (the projection's selection of
+        the pairs within the support, whose capacity is sized from the slots: ``projection.step_pairs``)
+        grows the slots.
 
         jax-md's own lists (sparse, or a box too small for a cell list) take jax-md's single extra capacity,
         per particle, which grows both: a quarter of the per-particle slots (at least 4) times ``tries``
@@ -455,7 +457,10 @@ class NeighborSearch(eqx.Module):
             internal = self.space.internal(position)
             k, d = int(filling(internal)), internal.shape[1]
             cells = max(cells + 1, (int(round(k ** (1.0 / d))) + tries) ** d)
-        extra = tries * max(4, old // 4) if code & int(pec.NEIGHBOR_LIST_OVERFLOW) else 0
+        # slots grow unless only the cell list ran out: an overflow the list's bits do not show is one of the
+        # capacities sized from the slots (the projection's selection of the support's pairs, projection.step_pairs)
+        slots_ran_out = bool(code & int(pec.NEIGHBOR_LIST_OVERFLOW)) or not code & int(pec.CELL_LIST_OVERFLOW)
+        extra = tries * max(4, old // 4) if slots_ran_out else 0
         return self._allocate_dense(self.space.internal(position), extra, cell_capacity=cells, min_slots=old)
 
     def _allocate_dense(self, internal: jax.Array, extra_capacity: int, cell_capacity: int | None = None,
