@@ -9,7 +9,7 @@ Contract:
       stacked :class:`~vsph_jax.diagnostics.StepStats` of every step.
     * The neighbour list is updated inside the scan; its capacity is static. Overflow is a value
       (``Trajectory.overflow``), never an exception inside ``jit``. :func:`run` is the host-side
-      wrapper that reallocates the list from the rollout's *initial* positions with more room and
+      wrapper that reallocates the list from the rollout's *initial* positions with more room for what ran out and
       redoes the rollout (the driver's rule, :mod:`vsph_jax.driver`), and raises
       :class:`RolloutError` when that does not help or the rollout went non-finite.
     * The gradient strategy is an object: :class:`Plain` (reverse mode stores every step's
@@ -253,6 +253,8 @@ class RolloutError(RuntimeError):
 
 
 def _grow(nbrs, retries):
+    """inverse.fit's growth (its line search's trials report that they overflowed, not what ran out): a quarter of
+    the slots, at least 4, times ``retries``, through jax-md's single extra capacity (both capacities grow)."""
     return retries * max(4, int(np.shape(nbrs.idx)[-1]) // 4)
 
 
@@ -276,7 +278,7 @@ def run(rollout_fn: Callable, state: State, system: System, dt, search: Neighbor
         if retry == max_reallocations:
             raise RolloutError(f"neighbour list still overflows after {max_reallocations} reallocations "
                                f"(capacity {int(np.shape(nbrs.idx)[-1])})")
-        nbrs = search.allocate(state.position, extra_capacity=_grow(nbrs, retry + 1))
+        nbrs = search.reallocate(state.position, traj.nbrs, retry + 1)  # grows what ran out (the driver's rule)
     check(traj, check_solver=check_solver)
     return traj, nbrs
 
