@@ -430,7 +430,7 @@ class NeighborSearch(eqx.Module):
         at ``position``, and at least one more than before. A cell that holds an :math:`m^d` block of a lattice
         gains a row in each direction when the flow stretches it (Taylor-Green at 30 per side, cells of
         exactly 3 dx: 9 a cell at allocation, 11 and 14 overflowed, 16 held; the projection's 50 x 50 record,
-        25: 31 overflowed, 40 held), so one reallocation usually suffices; a fixed multiplier would have to be
+        25: 31 overflowed, 36 held to t = 2), so one reallocation usually suffices; a fixed multiplier would have to be
         that large in every scene and rebuild (1.24-1.43 times a rebuild, README "Benchmarks"). Growing the
         slots for a cell-list overflow, as jax-md's single extra capacity does, makes every later pair sum
         pay for it. A list whose cell list overflowed counted its pairs short: they are counted afresh with
