@@ -341,12 +341,22 @@ def did_overflow(nbrs: NeighborList) -> jax.Array:
     return nbrs.did_buffer_overflow
 
 
+def _error_bits(nbrs: NeighborList) -> int:
+    """The list's jax-md error code on the host; a batch of lists (an ensemble) gives every bit any member set."""
+    return int(np.bitwise_or.reduce(np.ravel(np.asarray(nbrs.error.code))))
+
+
+def slot_growth(slots: int, tries: int) -> int:
+    """The slots a reallocation adds to a list of ``slots`` at its ``tries``-th try: a quarter, at least 4, each time."""
+    return tries * max(4, slots // 4)
+
+
 def overflow_reason(nbrs: NeighborList) -> str:
     """Which capacity a list that overflowed ran out of, in words (host side; "" when none did). The error
     code is a set of bits; a batch of lists (an ensemble) reports every bit any member set."""
     partition, _ = _jax_md()
     pec = partition.PartitionErrorCode
-    code = int(np.bitwise_or.reduce(np.ravel(np.asarray(nbrs.error.code))))
+    code = _error_bits(nbrs)
     names = [(pec.NEIGHBOR_LIST_OVERFLOW, f"neighbour slots ({int(nbrs.max_occupancy)} a particle)"),
              (pec.CELL_LIST_OVERFLOW, f"cell list ({nbrs.cell_list_capacity} a cell)")]
     return " and ".join(text for bit, text in names if code & int(bit))
@@ -447,21 +457,21 @@ class NeighborSearch(eqx.Module):
         old = int(np.shape(overflowed.idx)[-1])
         if not (self.format == "dense" and self.cell_list):
             per_particle = old if self.format == "dense" else max(1, old // position.shape[0])
-            return self.allocate(position, extra_capacity=tries * max(4, per_particle // 4))
+            return self.allocate(position, extra_capacity=slot_growth(per_particle, tries))
         partition, _ = _jax_md()
         pec = partition.PartitionErrorCode
-        code = int(np.bitwise_or.reduce(np.ravel(np.asarray(overflowed.error.code))))
+        code = _error_bits(overflowed)
+        internal = self.space.internal(position)
         cells = overflowed.cell_list_capacity
         if code & int(pec.CELL_LIST_OVERFLOW):
             _, filling, _, _ = _dense_allocator(self)
-            internal = self.space.internal(position)
             k, d = int(filling(internal)), internal.shape[1]
             cells = max(cells + 1, (int(round(k ** (1.0 / d))) + tries) ** d)
         # slots grow unless only the cell list ran out: an overflow the list's bits do not show is one of the
         # capacities sized from the slots (the projection's selection of the support's pairs, projection.step_pairs)
         slots_ran_out = bool(code & int(pec.NEIGHBOR_LIST_OVERFLOW)) or not code & int(pec.CELL_LIST_OVERFLOW)
-        extra = tries * max(4, old // 4) if slots_ran_out else 0
-        return self._allocate_dense(self.space.internal(position), extra, cell_capacity=cells, min_slots=old)
+        extra = slot_growth(old, tries) if slots_ran_out else 0
+        return self._allocate_dense(internal, extra, cell_capacity=cells, min_slots=old)
 
     def _allocate_dense(self, internal: jax.Array, extra_capacity: int, cell_capacity: int | None = None,
                         min_slots: int = 0) -> NeighborList:

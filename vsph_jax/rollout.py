@@ -70,7 +70,7 @@ import numpy as np
 
 from .diagnostics import StepStats
 from .lagrangian import System
-from .neighbors import NeighborList, NeighborSearch
+from .neighbors import NeighborList, NeighborSearch, slot_growth
 from .particles import State
 
 __all__ = ["GradientStrategy", "Plain", "Checkpointed", "Trajectory", "rollout", "run", "RolloutError",
@@ -255,7 +255,7 @@ class RolloutError(RuntimeError):
 def _grow(nbrs, retries):
     """inverse.fit's growth (its line search's trials report that they overflowed, not what ran out): a quarter of
     the slots, at least 4, times ``retries``, through jax-md's single extra capacity (both capacities grow)."""
-    return retries * max(4, int(np.shape(nbrs.idx)[-1]) // 4)
+    return slot_growth(int(np.shape(nbrs.idx)[-1]), retries)
 
 
 def run(rollout_fn: Callable, state: State, system: System, dt, search: NeighborSearch, nbrs=None,
