@@ -11,7 +11,7 @@ import pytest
 from vsph_jax import boundaries
 from vsph_jax.density import density_jacobian, density_rate, pair_geometry, summation_density, support_pairs
 from vsph_jax.kernels import CubicSpline, WendlandC2
-from vsph_jax.neighbors import did_overflow, make_space, neighbor_search, overflow_reason, pairs_of
+from vsph_jax.neighbors import did_overflow, make_space, mark_slots_overflow, neighbor_search, overflow_reason, pairs_of
 
 import reference
 
@@ -210,7 +210,8 @@ def test_reallocation_grows_only_what_ran_out():
     """NeighborSearch.reallocate (the driver's rule after an overflow): a cell-list overflow grows the cell list to a
     strained lattice's count, (round(k^(1/d)) + tries)^d for the fullest cell's k, and keeps the slots; a slots
     overflow grows the slots by tries x a quarter (at least 4) and keeps the cell list; the new lists hold every pair
-    and do not overflow; an overflow the list's bits do not show grows the slots; a sparse list grows through jax-md's
+    and do not overflow; a capacity sized from the slots that ran out (mark_slots_overflow) sets the slots' bit, which
+    stays through a rebuild, and grows the slots, as a list without bits does; a sparse list grows through jax-md's
     single extra capacity."""
     pos = jnp.asarray(boundaries.lattice([0.0, 0.0], [1.0, 1.0], 1.0 / 12))
     space = make_space([0.0, 0.0], [1.0, 1.0], [True, True], margin=0.0)
@@ -241,10 +242,15 @@ def test_reallocation_grows_only_what_ran_out():
         assert grown.max_occupancy == plain.max_occupancy + tries * max(4, slots // 4)
         assert grown.cell_list_capacity == plain.cell_list_capacity
         assert not bool(did_overflow(grown)) and pairs(grown) == pairs(plain)
-    # an overflow the list's bits do not show (the projection's support selection, sized from the slots): the slots
-    grown = search.reallocate(pos, plain, 1)
-    assert grown.max_occupancy == plain.max_occupancy + max(4, plain.max_occupancy // 4)
-    assert grown.cell_list_capacity == plain.cell_list_capacity
+    # a capacity sized from the slots (the projection's support selection) ran out: the slots' bit, kept by a rebuild
+    marked = jax.jit(mark_slots_overflow)(plain, jnp.asarray(True))
+    assert not bool(did_overflow(jax.jit(mark_slots_overflow)(plain, jnp.asarray(False))))
+    assert bool(did_overflow(marked)) and bool(did_overflow(rebuild(internal, marked)))
+    assert overflow_reason(rebuild(internal, marked)).startswith("neighbour slots")
+    for overflowed in (marked, plain):  # the bit, and no bit at all: the slots grow
+        grown = search.reallocate(pos, overflowed, 1)
+        assert grown.max_occupancy == plain.max_occupancy + max(4, plain.max_occupancy // 4)
+        assert grown.cell_list_capacity == plain.cell_list_capacity and not bool(did_overflow(grown))
     sparse = neighbor_search(space, 2 * h, 0.3 * h, format="sparse")
     small = sparse.allocate(pos)
     assert sparse.reallocate(pos, small, 1).idx.shape[-1] > small.idx.shape[-1]

@@ -10,7 +10,7 @@ import pytest
 
 from vsph_jax import driver, scenes
 from vsph_jax.lagrangian import discrete_lagrangian_fractional, pressure_energy
-from vsph_jax.neighbors import make_space, neighbor_search, pairs_of
+from vsph_jax.neighbors import make_space, neighbor_search, overflow_reason, pairs_of
 from vsph_jax.particles import FLUID
 from vsph_jax.projection import ConjugateGradient, DenseSolve, fractional_step, pressure_system, support_capacity
 
@@ -401,9 +401,10 @@ def test_step_reports_an_overflow_of_the_support_pairs(monkeypatch):
     monkeypatch.setattr(projection_module, "support_capacity", lambda *args, **kwargs: 1)
     init, step = fractional_step(search, **scene.projection_options)
     state, _ = jax.jit(init)(setup.state, nbrs, system, dt)
-    assert bool(jax.jit(step)(state, nbrs, system, dt)[2].overflow)
-    # the driver: the selection's overflow sets no bit of the list's, and its reallocation grows the slots, from
-    # which the selection's capacity follows (NeighborSearch.reallocate), so the run goes on
+    _, after, stats = jax.jit(step)(state, nbrs, system, dt)
+    assert bool(stats.overflow) and overflow_reason(after).startswith("neighbour slots")  # the slots' bit is set
+    # the driver: the reallocation grows the slots, from which the selection's capacity follows
+    # (NeighborSearch.reallocate), so the run goes on
     real, first = support_capacity, int(nbrs.idx.shape[1])
     monkeypatch.setattr(projection_module, "support_capacity",
                         lambda slots, *args, **kwargs: real(slots, *args, **kwargs) if slots > first else 1)

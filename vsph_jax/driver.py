@@ -468,8 +468,7 @@ def simulate(
                     f"neighbour list still overflows after {MAX_REALLOCATIONS} reallocations of the same chunk "
                     f"(capacity {capacity})", int(s.step), float(s.time), last_good_state=s)
             nb = search.reallocate(s.position, new_nb, tries)  # grows what ran out (NeighborSearch.reallocate)
-            # no bit set: a capacity the step sizes from the slots ran out (the projection's support pairs)
-            reason = overflow_reason(new_nb) or "the step's pairs within the support, sized from the slots"
+            reason = overflow_reason(new_nb) or "not recorded in the list's error bits"
             log.warning("neighbour list overflowed (%s) in the chunk from step %d (t = %.6g); reallocated "
                         "(slots %d -> %d, cell list %s -> %s a cell) and redid the chunk, compiled anew (larger "
                         "scene fields neighbor_capacity, now %g for %s, for the slots, cell_capacity, now %g, for "

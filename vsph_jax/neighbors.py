@@ -47,6 +47,7 @@ __all__ = [
     "Pairs",
     "pairs_of",
     "did_overflow",
+    "mark_slots_overflow",
     "format_of",
     "NeighborList",
     "snapshot",
@@ -341,6 +342,15 @@ def did_overflow(nbrs: NeighborList) -> jax.Array:
     return nbrs.did_buffer_overflow
 
 
+def mark_slots_overflow(nbrs: NeighborList, lost: jax.Array) -> NeighborList:
+    """``nbrs`` with its slots' overflow bit set where ``lost`` (jittable): for a capacity that a step sizes from
+    the slots and that ran out (the projection's pairs within the kernel support, ``projection.step_pairs``), so
+    that :func:`did_overflow` reports it, the driver's :meth:`NeighborSearch.reallocate` grows the slots and
+    :func:`overflow_reason` names them. The bit stays set through later updates and rebuilds, as jax-md's do."""
+    partition, _ = _jax_md()
+    return dataclasses.replace(nbrs, error=nbrs.error.update(partition.PartitionErrorCode.NEIGHBOR_LIST_OVERFLOW, lost))
+
+
 def _error_bits(nbrs: NeighborList) -> int:
     """The list's jax-md error code on the host; a batch of lists (an ensemble) gives every bit any member set."""
     return int(np.bitwise_or.reduce(np.ravel(np.asarray(nbrs.error.code))))
@@ -357,7 +367,8 @@ def overflow_reason(nbrs: NeighborList) -> str:
     partition, _ = _jax_md()
     pec = partition.PartitionErrorCode
     code = _error_bits(nbrs)
-    names = [(pec.NEIGHBOR_LIST_OVERFLOW, f"neighbour slots ({int(nbrs.max_occupancy)} a particle)"),
+    names = [(pec.NEIGHBOR_LIST_OVERFLOW, f"neighbour slots ({int(nbrs.max_occupancy)} a particle, or a capacity "
+                                          "sized from them: mark_slots_overflow)"),
              (pec.CELL_LIST_OVERFLOW, f"cell list ({nbrs.cell_list_capacity} a cell)")]
     return " and ".join(text for bit, text in names if code & int(bit))
 
@@ -444,9 +455,10 @@ class NeighborSearch(eqx.Module):
         that large in every scene and rebuild (1.24-1.43 times a rebuild, README "Benchmarks"). Growing the
         slots for a cell-list overflow, as jax-md's single extra capacity does, makes every later pair sum
         pay for it. A list whose cell list overflowed counted its pairs short: they are counted afresh with
-        the new cell list. An overflow that the list's error bits do not show (the projection's selection of
-        the pairs within the support, whose capacity is sized from the slots: ``projection.step_pairs``)
-        grows the slots.
+        the new cell list. A capacity sized from the slots that ran out (the projection's selection of the pairs
+        within the support, ``projection.step_pairs``) sets the slots' bit (:func:`mark_slots_overflow`): the
+        slots grow. A list that shows no bit at all also grows its slots (a caller that knows of an overflow
+        the bits do not record).
 
         jax-md's own lists (sparse, or a box too small for a cell list) take jax-md's single extra capacity,
         per particle, which grows both: a quarter of the per-particle slots (at least 4) times ``tries``
@@ -467,8 +479,7 @@ class NeighborSearch(eqx.Module):
             _, filling, _, _ = _dense_allocator(self)
             k, d = int(filling(internal)), internal.shape[1]
             cells = max(cells + 1, (int(round(k ** (1.0 / d))) + tries) ** d)
-        # slots grow unless only the cell list ran out: an overflow the list's bits do not show is one of the
-        # capacities sized from the slots (the projection's selection of the support's pairs, projection.step_pairs)
+        # slots grow unless only the cell list ran out (a list without bits: an overflow they do not record)
         slots_ran_out = bool(code & int(pec.NEIGHBOR_LIST_OVERFLOW)) or not code & int(pec.CELL_LIST_OVERFLOW)
         extra = slot_growth(old, tries) if slots_ran_out else 0
         return self._allocate_dense(internal, extra, cell_capacity=cells, min_slots=old)

@@ -144,7 +144,7 @@ from .density import DensityJacobian, density_from_geometry, density_jacobian, p
 from .diagnostics import step_stats
 from .lagrangian import (System, constraint_density, density, external_energy, fluid_pairs, kinetic_energy,
                          pressure_energy_of_density, rayleigh_dissipation)
-from .neighbors import NeighborList, NeighborSearch, did_overflow, pairs_of
+from .neighbors import NeighborList, NeighborSearch, did_overflow, mark_slots_overflow, pairs_of
 from .particles import State
 
 __all__ = ["LinearSolver", "ConjugateGradient", "default_solver", "step_pairs", "support_capacity", "DenseSolve", "SolveInfo", "STABILIZATION", "fractional_step", "PressureSystem",
@@ -473,7 +473,8 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
         compact_pairs: each step's sums over pairs at x_n run over the pairs within the kernel support
             only (:func:`~vsph_jax.density.support_pairs`, dense lists; the same values), not over all
             those the list holds out to cutoff + skin. A row with more such pairs than
-            :func:`support_capacity` is an overflow of the list.
+            :func:`support_capacity` is an overflow of the list's slots (its bit is set:
+            :func:`~vsph_jax.neighbors.mark_slots_overflow`).
 
     Returns:
         ``(init_fn, step_fn)``. ``step_fn(state, nbrs, system, dt) -> (state, nbrs, stats)``.
@@ -616,16 +617,14 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
         if not incremental:
             p_old = jnp.zeros_like(p_old)
         fluid = particles.fluid[:, None]
-        overflow = did_overflow(nbrs)
         shifting = system.model.shifting
         if shifting is not None:  # opt-in, non-variational: see vsph_jax.shifting (as in the explicit step)
             x, v = shifting(x, v, density(x, system, pairs), system, pairs, dt)
-            nbrs = neighbor.update(x, nbrs)
+            nbrs = neighbor.update(x, nbrs)  # the list's error bits stay set through an update (jax-md's too)
             pairs = pairs_of(nbrs)
-            overflow = overflow | did_overflow(nbrs)
         pairs_reach = pairs  # out to cutoff + skin: for the densities at x_{n+1} of the position-level form
         pairs, lost = at_support(x, pairs, system)
-        overflow = overflow | lost
+        nbrs = mark_slots_overflow(nbrs, lost)  # a capacity sized from the slots: the driver grows the slots
 
         ps = pressure_system(x, system, pairs, dt, free_surface_threshold, stabilization)
         slv = get_solver(x.dtype)
@@ -755,7 +754,7 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
         new_state = State(position=x_new, velocity=v_new, pressure=p_mean, time=state.time + dt, step=state.step + 1,
                           pressure_half=p_new)
         energy = kinetic_energy(0.5 * (v + v_new), particles) + external_energy(x, system)
-        stats = step_stats(new_state, ps.rho, system, energy=energy, overflow=overflow | did_overflow(nbrs),
+        stats = step_stats(new_state, ps.rho, system, energy=energy, overflow=did_overflow(nbrs),
                            solver_residual=info.residual, solver_failed=~info.converged,
                            free_surface=jnp.sum(particles.fluid & ~ps.constrained))
         return new_state, nbrs, stats
