@@ -22,11 +22,10 @@ from vsph_jax.projection import ConjugateGradient, DenseSolve
 ROOT = Path(__file__).resolve().parents[1]
 N_STEPS = 20
 EVERY = 5
-FD_REL = {"wcsph": 1e-5,
-          # isph: 2.5e-5 on the initial positions since Morris's wall extrapolation (beta) entered the viscous
-          # term, independent of the FD step (1e-6 and 1e-5 of the scale): not FD noise, not yet explained
-          # (issue 4 note); the other isph parameters stay below 5e-6
-          "isph": 1e-4}
+# issue 4's bound for both methods. The projection's errors (2026-12-22, CG tol 1e-10): viscosity 1.4e-6, artificial
+# viscosity 1.9e-7, gravity 2.3e-7, h 2.6e-6, initial positions 2.2e-6, velocities 2.8e-6, wall velocity 2.0e-6 (the
+# 2.5e-5 on the initial positions that an earlier note left unexplained, and the bound of 1e-4 it set, are gone)
+FD_REL = {"wcsph": 1e-5, "isph": 1e-5}
 
 
 def tank_scene():
@@ -267,7 +266,7 @@ def test_jvp_equals_vjp(problems):
     np.testing.assert_allclose(float(forward), float(reverse), rtol=1e-10)
 
 
-def _one_step_grad(solver, tank):
+def _one_step_grad(solver, tank, loss_scale=1.0):
     setup, search, nbrs = tank
     _, step_fn = make_step("isph", search, {"solver": solver})
     rng = np.random.default_rng(5)
@@ -280,7 +279,7 @@ def _one_step_grad(solver, tank):
         state, system = inverse.apply({"viscosity": inverse.Viscosity(), "gravity": inverse.Gravity(),
                                        "position": inverse.InitialPosition()}, values, start, setup.system)
         new, _, stats = step_fn(state, nbrs, system, jnp.asarray(setup.dt))
-        return jnp.sum(w * new.velocity) + 1e-4 * jnp.sum(new.pressure_half), stats.solver_residual
+        return loss_scale * (jnp.sum(w * new.velocity) + 1e-4 * jnp.sum(new.pressure_half)), stats.solver_residual
 
     values = {"viscosity": setup.system.model.dissipation[0].viscosity, "gravity": setup.system.model.gravity,
               "position": setup.state.position}
@@ -315,6 +314,18 @@ def test_cg_gradient_equals_dense_gradient(tank):
           f"grad rel err {err_short:.1e}")
     assert float(res_short) > 1e-4  # it did stop short, and the step reports it
     assert err_short > 10 * err and np.isfinite(err_short)
+
+
+def test_cg_gradient_does_not_depend_on_the_loss_scale(tank):
+    """The adjoint CG solve is relative to its own right-hand side (ConjugateGradient's stopping rules): the
+    gradient of a loss scaled by 1e-9 is 1e-9 times the gradient, at the default float64 tolerance (1e-6).
+    Before, the adjoint took the forward solve's absolute floor (tol times the forward scale) and stopped at
+    zero whenever the scaled loss's adjoint rhs fell below it."""
+    solver = ConjugateGradient(tol=1e-6)
+    g, _ = _one_step_grad(solver, tank)
+    g_small, _ = _one_step_grad(solver, tank, loss_scale=1e-9)
+    err = _rel({k: v * 1e9 for k, v in g_small.items()}, g)
+    assert err < 1e-9, err
 
 
 def test_ensemble_sharded_over_two_host_devices_equals_loop(problems):

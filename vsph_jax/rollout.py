@@ -39,7 +39,10 @@ How gradients treat the discrete parts of a step:
       ``jax.scipy.sparse.linalg.cg`` is wrapped in ``lax.custom_linear_solve``, so its derivative
       is *implicit*: for :math:`x = A(\theta)^{-1} b(\theta)` the JVP is
       :math:`\dot x = A^{-1}(\dot b - \dot A x)` and the VJP solves :math:`A^T \lambda = \bar x`
-      (A is symmetric), each with the same CG and tolerance; no CG iteration is differentiated.
+      (A is symmetric), each with the same CG; no CG iteration is differentiated. The adjoint solve
+      stops at ``tol`` relative to its own right-hand side, so the gradient does not depend on the
+      loss's scale (the forward solve's absolute floor, in its own units, once stopped adjoint solves
+      at zero: :class:`~vsph_jax.projection.ConjugateGradient`).
       The derivative is that of the *exact* solve evaluated at the returned x. When CG stops short
       of its tolerance (or at ``maxiter``) the forward x and the adjoint :math:`\lambda` each
       carry an error of the order of the relative residual, and the gradient is that of the
