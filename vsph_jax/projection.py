@@ -417,9 +417,11 @@ def explicit_force(x, v, p, system, pairs, ps):
     The pressure potential's gradient is ``jax.grad`` of :func:`pressure_energy` by the chain
     rule through the density: ``jax.grad`` in rho, then G^T from the step's Jacobian
     (the same derivative, without evaluating the kernel gradients again;
-    ``tests/test_projection.py`` compares it with ``jax.grad`` of :func:`pressure_energy`)."""
-    pressure_force = ps.jacobian.vjp(jax.grad(pressure_energy_of_density)(ps.rho, p, system))
-    force = -jax.grad(external_energy)(x, system) - pressure_force
+    ``tests/test_projection.py`` compares it with ``jax.grad`` of :func:`pressure_energy`). ``p=None``: no
+    pressure in the predictor (Chorin's form, the starting pressure), and no product G^T 0 to pay for."""
+    force = -jax.grad(external_energy)(x, system)
+    if p is not None:
+        force = force - ps.jacobian.vjp(jax.grad(pressure_energy_of_density)(ps.rho, p, system))
     if system.model.dissipation:
         force = force - jax.grad(rayleigh_dissipation, argnums=1)(x, v, system, pairs, ps.rho)
     return force
@@ -618,8 +620,7 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
         # when a list overflows, so a truncated selection here would stay in P^{-1/2} (review, 2026-12-17)
         pairs = pairs_of(nbrs)
         ps = pressure_system(x, system, pairs, dt, free_surface_threshold, stabilization)
-        zero = jnp.zeros_like(state.pressure)
-        force = explicit_force(x, v, zero, system, pairs, ps)
+        force = explicit_force(x, v, None, system, pairs, ps)
         fluid = system.particles.fluid[:, None]
         v_tilde = jnp.where(fluid, v + dt * force / system.particles.mass[:, None], v)
         diagonal = ps.jacobi_diagonal()
@@ -649,7 +650,7 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
         ps = pressure_system(x, system, pairs, dt, free_surface_threshold, stabilization)
         slv = get_solver(x.dtype)
         # eq. (32): forces of the Lagrangian (23) at x_n with P^{n-1/2} frozen, and viscosity
-        force = explicit_force(x, v, p_old, system, pairs, ps)
+        force = explicit_force(x, v, p_old if incremental else None, system, pairs, ps)
         v_tilde = jnp.where(fluid, v + dt * force / particles.mass[:, None], v)
 
         scale = rhs_scale(ps, system, jnp.linalg.norm(v_tilde, axis=-1) + jnp.linalg.norm(v, axis=-1))
@@ -677,7 +678,11 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
                 # tolerance is relative to the whole system's rhs, |A (y + guess) - b| <= tol |b|: relative to
                 # the difference's rhs, which a good guess makes round-off, float32 cannot meet it (the dam break
                 # at dx = 0.03 from rest stopped at step 1 with a "residual" of 0.71 of a rhs of round-off)
-                # (over the rows the solvers keep: diagonal > 0, see ConjugateGradient.solve)
+                # (over the rows the solvers keep: diagonal > 0, see ConjugateGradient.solve). Starting CG at
+                # x0 = guess instead would save the application of A to the guess that jax's CG makes to 0, but
+                # it took 12 operator applications a step against 6 (SPlisHSPlasH's dam break at t = 0.31 s,
+                # 2026-12-22), likely because the solvers' shift eps diag(A) (ConjugateGradient.solve) then acts
+                # on the whole pressure, whose diag(A) image is far larger than its A image, not on the change
                 whole = jnp.linalg.norm(jnp.where(diagonal > 0, rhs, 0.0))
                 y, info = solve_with(ps, slv, diagonal, rhs - ps.apply(guess), jnp.maximum(scale, whole))
                 return y + guess, info
