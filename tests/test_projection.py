@@ -12,7 +12,8 @@ from vsph_jax import driver, scenes
 from vsph_jax.lagrangian import discrete_lagrangian_fractional, pressure_energy
 from vsph_jax.neighbors import make_space, neighbor_search, overflow_reason, pairs_of
 from vsph_jax.particles import FLUID
-from vsph_jax.projection import ConjugateGradient, DenseSolve, fractional_step, pressure_system, support_capacity
+from vsph_jax.projection import (ConjugateGradient, DenseSolve, fractional_step, pressure_system, step_pairs,
+                                 support_capacity)
 
 import reference
 from helpers import perturbed
@@ -356,6 +357,45 @@ def test_step_on_support_pairs_equals_step_on_whole_list(options):
     np.testing.assert_allclose(np.asarray(b.velocity), np.asarray(a.velocity), rtol=0, atol=1e-6 * speed)
     np.testing.assert_allclose(np.asarray(b.pressure), np.asarray(a.pressure), rtol=0,
                                atol=1e-6 * float(jnp.abs(a.pressure).max()))
+
+
+def test_a_list_without_skin_gives_the_same_steps():
+    """skin = 0 (scenes.SKIN): the list holds the pairs within the support, rebuilt at every step, in a multiple of 8
+    slots, and the step sums over it as it is; both methods' steps agree with the default skin's to the round-off
+    of another pair order (the projection: to its CG tolerance). The position level, which needs pairs beyond the
+    support at x^{n+1}, refuses it, naming the field."""
+    scene = scenes.apply_overrides(dataclasses.replace(scenes.preset("dam_break"), dx=0.1), {"projection": "standard"})
+    for method in ("isph", "wcsph"):
+        runs = []
+        for skin in (None, 0.0):
+            setup = scenes.build(dataclasses.replace(scene, skin=skin), dtype=jnp.float64, method=method)
+            system, dt = setup.system, jnp.asarray(setup.dt)
+            start = perturbed(setup, amplitude=0.15)
+            search = setup.neighbor_search()
+            nbrs = search.allocate(start.position)
+            init, step = driver.make_step(method, search, scene.projection_options if method == "isph" else None)
+            state = jax.jit(init)(start, nbrs, system, dt)[0] if method == "isph" else start
+            step = jax.jit(step)
+            for _ in range(5):
+                state, nbrs, stats = step(state, nbrs, system, dt)
+                assert not bool(stats.overflow)
+            assert search.strained_cells == (skin == 0)  # the cell list sized for a strained lattice (neighbor_search)
+            if skin == 0:
+                assert setup.skin == 0 and nbrs.idx.shape[1] % 8 == 0
+                if method == "isph":
+                    pairs = pairs_of(nbrs)
+                    assert step_pairs(state.position, pairs, system, search)[0] is pairs
+            runs.append(state)
+        a, b = runs
+        speed = float(jnp.abs(a.velocity).max())
+        assert speed > 0
+        tol = 1e-6 if method == "isph" else 1e-10
+        np.testing.assert_allclose(np.asarray(b.velocity), np.asarray(a.velocity), rtol=0, atol=tol * speed)
+    with pytest.raises(scenes.SceneError, match="skin=0.0"):
+        scenes.build(dataclasses.replace(scene, skin=0.0, constraint="position"), method="isph")
+    search = neighbor_search(setup.system.space, setup.cutoff, 0.0)
+    with pytest.raises(ValueError, match="skin 0"):
+        fractional_step(search, constraint="position")
 
 
 def _lattice_count(radius, dim):

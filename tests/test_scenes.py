@@ -99,6 +99,8 @@ def test_toml_scene(tmp_path):
     ({"dim": 4}, "dim=4"),
     ({"kernel": "gauss"}, "kernel='gauss'"),
     ({"fluid_blocks": (((0.0, 0.0), (9.0, 1.0)),)}, "fluid_blocks"),
+    ({"skin": -0.1}, "skin=-0.1"),
+    ({"skin": 3.0}, "skin=3.0"),
 ])
 def test_bad_scene_values_raise_clear_errors(changes, match):
     with pytest.raises(scenes.SceneError, match=match):
@@ -108,6 +110,7 @@ def test_bad_scene_values_raise_clear_errors(changes, match):
 def test_overrides_and_unknown_names():
     s = scenes.apply_overrides(scenes.preset("dam_break"), {"viscosity": "0.02", "no_slip": "true"})
     assert s.viscosity == 0.02 and s.no_slip is True
+    assert scenes.apply_overrides(s, {"skin": "0"}).skin == 0.0 and scenes.apply_overrides(s, {"skin": "none"}).skin is None
     with pytest.raises(scenes.SceneError, match="did you mean 'viscosity'"):
         scenes.apply_overrides(scenes.preset("dam_break"), {"viscosty": "0.02"})
     with pytest.raises(scenes.SceneError, match="did you mean 'dam_break'"):

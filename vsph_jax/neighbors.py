@@ -423,6 +423,7 @@ class NeighborSearch(eqx.Module):
     cell_capacity_multiplier: float = eqx.field(static=True)
     cell_list: bool = eqx.field(static=True)  # whether jax-md's cell list is used (decided once, in neighbor_search)
     _fns: object = eqx.field(static=True)
+    strained_cells: bool = eqx.field(static=True, default=False)  # see neighbor_search
 
     def allocate(self, position: jax.Array, extra_capacity: int = 0) -> NeighborList:
         """Build a list with fresh capacity (not jittable).
@@ -501,10 +502,17 @@ class NeighborSearch(eqx.Module):
         n = internal.shape[0]
         cl_fn, filling, occupancy, rebuild = _dense_allocator(self)
         if cell_capacity is None:
-            cell_capacity = int(int(filling(internal)) * self.cell_capacity_multiplier) + extra_capacity
+            k = int(filling(internal))
+            cell_capacity = int(k * self.cell_capacity_multiplier) + extra_capacity
+            if self.strained_cells:  # see neighbor_search
+                cell_capacity = max(cell_capacity, (int(round(k ** (1.0 / internal.shape[1]))) + 1) ** internal.shape[1])
         candidates = 3 ** internal.shape[1] * cell_capacity
         occupied = int(occupancy(internal, cell_capacity))
         slots = min(max(int(occupied * self.capacity_multiplier), min_slots) + extra_capacity, candidates, n - 1)
+        if self.skin == 0:
+            # the list is the step's pairs within the support (projection.step_pairs): its rows a multiple of 8
+            # slots, which XLA runs faster on this CPU than other lengths (see projection.support_capacity)
+            slots = min(-(-slots // 8) * 8, candidates, n - 1)
         template = partition.NeighborList(
             jnp.full((n, slots), n, jnp.int32), internal, partition.PartitionError(jnp.zeros((), jnp.uint8)),
             cell_capacity, slots, partition.NeighborListFormat.Dense, self.cutoff + self.skin, cl_fn, self._fns.update)
@@ -597,6 +605,7 @@ def neighbor_search(
     format: str = "dense",
     capacity_multiplier: float = 1.25,
     cell_capacity_multiplier: float | None = None,
+    strained_cells: bool = False,
 ) -> NeighborSearch:
     """Neighbour lists holding all pairs within ``cutoff + skin``.
 
@@ -618,6 +627,13 @@ def neighbor_search(
             it gets the larger of the two. The cell list's capacity sets the order of each particle's
             pairs (jax-md's slot assignment; the pairs themselves do not change), so it changes sums by
             round-off; the slot count does not (measured, README "Validation", Taylor-Green).
+        strained_cells: a dense list's cell list at allocation holds at least a lattice strained by a row in
+            each direction, (round(k^(1/d)) + 1)^d a cell for the fullest cell's k (the rule of
+            :meth:`NeighborSearch.reallocate` from the start). For a list rebuilt at every step (``skin = 0``:
+            ``scenes.Setup.neighbor_search`` asks for it), whose cells are the support's size and hold a few rows:
+            SPlisHSPlasH's dam break with ``--cfl 0.75`` and skin 0 overflowed its 11 a cell at jax-md's 1.25 at
+            t = 0.17 s, and the reallocation, its recompilation and the redone chunk made the run slower than with
+            the default skin; 16 held to t = 1 s (2026-12-22).
     """
     if format not in FORMATS:
         raise ValueError(f"neighbor format must be one of {FORMATS}, got format={format!r}")
@@ -647,4 +663,4 @@ def neighbor_search(
         format=fmt,
     )
     return NeighborSearch(space, float(cutoff), float(skin), format, float(capacity_multiplier),
-                          float(cell_capacity_multiplier), cell_list, fns)
+                          float(cell_capacity_multiplier), cell_list, fns, bool(strained_cells))

@@ -449,7 +449,10 @@ def support_capacity(slots: int, cutoff: float, skin: float, dim: int, headroom:
 def step_pairs(x, pairs, system: System, neighbor: NeighborSearch):
     """The pairs a step sums over at ``x``: a dense list's pairs within the kernel support in
     :func:`support_capacity` slots (:func:`~vsph_jax.density.support_pairs`), and whether a row had more; a
-    sparse list's pairs as they are."""
+    sparse list's pairs as they are, and so a list without a skin (``neighbor.skin == 0``: rebuilt at every
+    update, at ``x``, it holds the pairs within the support and no others)."""
+    if neighbor.skin == 0:
+        return pairs, jnp.zeros((), bool)
     n, slots = pairs.j.shape if pairs.dense else (0, 0)
     # jax-md caps a dense list at N - 1 slots (every other particle): there the list has no head room to
     # grow into, and a capacity in proportion to the volumes could overflow for good (a 5 x 5 periodic box)
@@ -592,6 +595,9 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
         raise ValueError(f"density_feedback={density_feedback!r}; expected a number >= 0")
     if not 0.0 <= theta <= 1.0:
         raise ValueError(f"theta={theta!r}; expected a number in [0, 1]")
+    if constraint == "position" and neighbor.skin == 0:
+        raise ValueError("constraint='position' with a neighbour search of skin 0: the position level evaluates "
+                         "densities at x^{n+1} with the list built at x^n, which needs a skin > 0")
     if not 0.0 <= free_surface_threshold < 1.0:
         raise ValueError(f"free_surface_threshold={free_surface_threshold!r}; expected a number in [0, 1)")
     def at_support(x, pairs, system):

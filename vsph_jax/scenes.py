@@ -80,6 +80,20 @@ CAPACITY_STRAINED = 1.6
 CAPACITY_DEFAULT = 1.25  # jax-md's
 METHODS = ("wcsph", "isph")
 CAPACITY_FIELDS = ("neighbor_capacity", "cell_capacity")
+# The neighbour list's skin (in h) unless the scene's ``skin`` sets one: a list holds the pairs within cutoff + skin and
+# is rebuilt when a particle has moved skin / 2. The projection evaluates densities at x^{n+1} with the list built at
+# x^n (its position level), and takes larger steps: a wider skin. ``skin = 0``: a list of the pairs within the support
+# alone, rebuilt at every step (its cell list sized for a strained lattice: neighbor_search(strained_cells=True)), which
+# the step sums over as it is (no selection of the support's pairs). It can pay where the step moves the fastest
+# particle beyond skin / 2 anyway: a step at the advective limit with cfl > 0.3 (projection) moves it cfl h. Measured
+# (2026-12-22, float32, SPlisHSPlasH's dam break to t = 1 s, standard form, --cfl 0.75, where the default skin's list was
+# rebuilt in about 0.9 of the steps; one process each, in turn): run time 6.33 / 6.16 s at skin 0 (its cell list 16 a
+# cell, what the rule gives, set there by cell_capacity = 1.8) against 7.45 / 7.07 s on a fast phase of the machine
+# (0.85, 0.87), but five pairs with the rule later, on a slow phase, 0.83-1.34, median 0.99
+# (whole processes 0.80-1.19, median 0.96): a gain of up to about 15 % that the machine's noise can hide, so the
+# presets keep the skin. 307 and 313 steps: another list's round-off moves the adaptive halvings. Far below that
+# step a list with a skin is rebuilt only every few steps (not measured at skin 0 there).
+SKIN = {"wcsph": 0.3, "isph": 0.6}
 # the explicit scheme's slots strained, the projection's at the default (the Taylor-Green vortex, the cavities)
 _SLOTS_STRAINED_EXPLICIT = {"wcsph": CAPACITY_STRAINED, "isph": CAPACITY_DEFAULT}
 
@@ -128,6 +142,7 @@ class Scene:
     neighbor_capacity: float | dict = CAPACITY_DEFAULT  # a number, or one per method: {"wcsph": .., "isph": ..}
     cell_capacity: float | dict = CAPACITY_DEFAULT
     perturbation: float = 0.0
+    skin: float | None = None  # the neighbour list's skin in h; None: the method's (SKIN)
 
     def __post_init__(self):
         _validate(self)
@@ -222,6 +237,9 @@ def _validate(s: Scene):
         v = getattr(s, fname)
         if not _finite_number(v) or not v > 0:
             _fail(n, fname, v, "expected a finite number > 0")
+    if s.skin is not None and (not _finite_number(s.skin) or not 0 <= s.skin <= 2):
+        _fail(n, "skin", s.skin, "expected a number in [0, 2] (the neighbour list's skin in h), or unset (the "
+              f"method's: {SKIN})")
     if not _finite_number(s.perturbation) or not 0 <= s.perturbation < 0.5:
         _fail(n, "perturbation", s.perturbation, "expected a number in [0, 0.5) (a fraction of dx)")
     for fname in ("viscosity", "artificial_viscosity", "headroom", "shifting"):
@@ -386,7 +404,7 @@ def _coerce(scene: Scene, key: str, value):
         value = _tuplify(value)
     expected = type(current) if current is not None else None
     if key in ("dx", "t_end", "h_factor", "rest_density", "viscosity", "artificial_viscosity",
-               "reference_speed", "sound_speed_factor", "cfl", "dt", "frame_interval", "headroom"):
+               "reference_speed", "sound_speed_factor", "cfl", "dt", "frame_interval", "headroom", "skin"):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise SceneError(f"scene key {key}={value!r} has the wrong type; expected a number")
         return float(value)
@@ -514,10 +532,12 @@ class Setup:
     def neighbor_search(self, format: str = "dense", space=None) -> NeighborSearch:
         """The scene's neighbour search: pairs within ``cutoff + skin``, with the scene's head room for this
         setup's method (``neighbor_capacity`` for each particle's slots, ``cell_capacity`` for the cell list), in
-        ``space`` (default the built system's; the driver passes a caller's own system's)."""
+        ``space`` (default the built system's; the driver passes a caller's own system's). Without a skin (the
+        scene's ``skin = 0``) the list is rebuilt at every step, and its cell list sized for a strained lattice
+        (``neighbor_search(strained_cells=True)``)."""
         return neighbor_search(self.system.space if space is None else space, self.cutoff, self.skin, format=format,
                                capacity_multiplier=self.neighbor_capacity,
-                               cell_capacity_multiplier=self.cell_capacity)
+                               cell_capacity_multiplier=self.cell_capacity, strained_cells=self.skin == 0)
 
     def wall_bounds(self) -> tuple[np.ndarray, np.ndarray, float]:
         """(lower, upper, top): where a fluid particle has crossed a wall.
@@ -799,8 +819,11 @@ def build_from_particles(scene: Scene, fluid_position, fluid_velocity, wall_posi
     if scene.walls == "open_top" or scene.headroom > 0:
         hi_sp = hi_sp.copy()
         hi_sp[-1] = upper[-1] + max(scene.headroom, thick)
-    # the projection evaluates densities at x^{n+1} with the list built at x^n: a wider skin
-    skin = 0.3 * h if method == "wcsph" else 0.6 * h
+    # the projection evaluates densities at x^{n+1} with the list built at x^n: a wider skin (SKIN)
+    if scene.skin == 0 and method == "isph" and scene.constraint == "position":
+        _fail(scene.name, "skin", scene.skin, "the position level (constraint = 'position') evaluates densities at "
+              "x^{n+1} with the list built at x^n: it needs a skin > 0")
+    skin = (SKIN[method] if scene.skin is None else scene.skin) * h
     cutoff = kernel.support * h
     space = make_space(lo_sp, hi_sp, periodic, margin=cutoff + skin + scene.dx)
 
