@@ -22,10 +22,13 @@ from vsph_jax.projection import ConjugateGradient, DenseSolve
 ROOT = Path(__file__).resolve().parents[1]
 N_STEPS = 20
 EVERY = 5
-# issue 4's bound for both methods. The projection's errors (2026-12-22, CG tol 1e-10): viscosity 1.4e-6, artificial
-# viscosity 1.9e-7, gravity 2.3e-7, h 2.6e-6, initial positions 2.2e-6, velocities 2.8e-6, wall velocity 2.0e-6 (the
-# 2.5e-5 on the initial positions that an earlier note left unexplained, and the bound of 1e-4 it set, are gone)
+# issue 4's bound for both methods. The projection's central differences carry the forward CG's stopping noise over
+# the FD step: at CG tol 1e-10 the initial positions' error was 1.9e-4 / 3.2e-5 / 4.4e-6 at steps of 1e-7 / 1e-6 /
+# 1e-5 of the scale (proportional to 1/step: noise; 2.1e-5 at 1e-4: truncation), and another round-off of the walls'
+# densities moved it between 2.2e-6 and 3.2e-5 (2026-12-22; the "2.5e-5, not explained" of an earlier note). At tol
+# 1e-12 it is 1.3e-6 / 7.3e-8 at 1e-7 / 1e-6: the projection's problem solves at 1e-12 (CG_TOL)
 FD_REL = {"wcsph": 1e-5, "isph": 1e-5}
+CG_TOL = 1e-12
 
 
 def tank_scene():
@@ -81,7 +84,7 @@ class Problem:
         kick = np.where(fluid, 0.05 * rng.normal(size=self.setup.state.velocity.shape), 0.0)
         self.state = dataclasses.replace(self.setup.state, velocity=self.setup.state.velocity + kick)
         self.search = neighbor_search(self.system.space, self.setup.cutoff, self.setup.skin, format="dense")
-        options = None if method == "wcsph" else {"solver": solver or ConjugateGradient(tol=1e-10)}
+        options = None if method == "wcsph" else {"solver": solver or ConjugateGradient(tol=CG_TOL)}
         init_fn, step_fn = make_step(method, self.search, options)
         self.step_fn, self.init_fn = step_fn, init_fn
         self.dt = jnp.asarray(self.setup.dt)
@@ -131,7 +134,7 @@ def _fd(loss, values, key, direction, eps):
 # steps were chosen by a convergence study (README.md): the explicit scheme's tension cut-off (P = 0
 # for J > 1) and the artificial viscosity's min(v.x, 0) are C1, so a large step that moves particles
 # across them has an O(eps) error, and the small steps are limited by round-off (and, for the
-# projection, by the CG tolerance 1e-10).
+# projection, by the CG tolerance, CG_TOL).
 SCALE = {"viscosity": 1e-3, "artificial_viscosity": 0.1, "gravity": 10.0, "rest_density": 1000.0, "h": 0.05,
          "position": 0.04, "velocity": 1.0, "wall_velocity": 1.0, "bulk_modulus": 1e5}
 EPS = {"wcsph": {"viscosity": 1e-4, "artificial_viscosity": 1e-4, "gravity": 1e-4, "rest_density": 1e-6, "h": 1e-5,
@@ -250,7 +253,7 @@ def test_checkpointed_equals_plain_isph(problems, save_solves):
     g_ck = jax.jit(jax.grad(lambda v: loss(v, ck)))(sub)
     g_plain = prob.grad(prob.values)
     # not 1e-10: CG stops at a data-dependent iteration, and the recomputed forward pass of a
-    # checkpointed block is compiled differently, so the solves differ at the CG tolerance (1e-10);
+    # checkpointed block is compiled differently, so the solves differ at the CG tolerance (CG_TOL);
     # measured: 2e-9 relative at most. (The explicit scheme agrees to 1e-10, test above.)
     for key in keys:
         scale = float(jnp.max(jnp.abs(g_plain[key])))

@@ -509,9 +509,11 @@ class NeighborSearch(eqx.Module):
         candidates = 3 ** internal.shape[1] * cell_capacity
         occupied = int(occupancy(internal, cell_capacity))
         slots = min(max(int(occupied * self.capacity_multiplier), min_slots) + extra_capacity, candidates, n - 1)
-        if self.skin == 0:
+        if self.strained_cells and self.skin == 0:
             # the list is the step's pairs within the support (projection.step_pairs): its rows a multiple of 8
-            # slots, which XLA runs faster on this CPU than other lengths (see projection.support_capacity)
+            # slots, which XLA runs faster on this CPU than other lengths (see projection.support_capacity). Not for
+            # other skin-0 lists (the walls' one-off densities, boundaries): another slot count moves their sums'
+            # round-off, and with it every run's (test_rollout's FD errors moved by 10 times, 2026-12-22)
             slots = min(-(-slots // 8) * 8, candidates, n - 1)
         template = partition.NeighborList(
             jnp.full((n, slots), n, jnp.int32), internal, partition.PartitionError(jnp.zeros((), jnp.uint8)),
@@ -629,8 +631,9 @@ def neighbor_search(
             round-off; the slot count does not (measured, README "Validation", Taylor-Green).
         strained_cells: a dense list's cell list at allocation holds at least a lattice strained by a row in
             each direction, (round(k^(1/d)) + 1)^d a cell for the fullest cell's k (the rule of
-            :meth:`NeighborSearch.reallocate` from the start). For a list rebuilt at every step (``skin = 0``:
-            ``scenes.Setup.neighbor_search`` asks for it), whose cells are the support's size and hold a few rows:
+            :meth:`NeighborSearch.reallocate` from the start), and with ``skin = 0`` its rows a multiple of 8
+            slots. For a list rebuilt at every step (``skin = 0``: ``scenes.Setup.neighbor_search`` asks for it),
+            whose cells are the support's size and hold a few rows:
             SPlisHSPlasH's dam break with ``--cfl 0.75`` and skin 0 overflowed its 11 a cell at jax-md's 1.25 at
             t = 0.17 s, and the reallocation, its recompilation and the redone chunk made the run slower than with
             the default skin; 16 held to t = 1 s (2026-12-22).
