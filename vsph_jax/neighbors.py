@@ -513,7 +513,7 @@ class NeighborSearch(eqx.Module):
             # the list is the step's pairs within the support (projection.step_pairs): its rows a multiple of 8
             # slots, which XLA runs faster on this CPU than other lengths (see projection.support_capacity). Not for
             # other skin-0 lists (the walls' one-off densities, boundaries): another slot count moves their sums'
-            # round-off, and with it every run's (test_rollout's FD errors moved by 10 times, 2026-12-22)
+            # round-off, and with it every run's (test_rollout's FD error on positions went from 2.2e-6 to 3.2e-5, 2026-12-22)
             slots = min(-(-slots // 8) * 8, candidates, n - 1)
         template = partition.NeighborList(
             jnp.full((n, slots), n, jnp.int32), internal, partition.PartitionError(jnp.zeros((), jnp.uint8)),
