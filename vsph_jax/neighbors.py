@@ -361,6 +361,12 @@ def slot_growth(slots: int, tries: int) -> int:
     return tries * max(4, slots // 4)
 
 
+def _strained_cell_count(k: int, dim: int, rows: int) -> int:
+    """A cell's slots for a lattice block of the fullest cell's ``k`` particles strained by ``rows`` more rows in each
+    direction: (round(k^(1/d)) + rows)^d (NeighborSearch.reallocate, and neighbor_search's ``strained_cells``)."""
+    return (int(round(k ** (1.0 / dim))) + rows) ** dim
+
+
 def overflow_reason(nbrs: NeighborList) -> str:
     """Which capacity a list that overflowed ran out of, in words (host side; "" when none did). The error
     code is a set of bits; a batch of lists (an ensemble) reports every bit any member set."""
@@ -479,7 +485,7 @@ class NeighborSearch(eqx.Module):
         if code & int(pec.CELL_LIST_OVERFLOW):
             _, filling, _, _ = _dense_allocator(self)
             k, d = int(filling(internal)), internal.shape[1]
-            cells = max(cells + 1, (int(round(k ** (1.0 / d))) + tries) ** d)
+            cells = max(cells + 1, _strained_cell_count(k, d, tries))
         # slots grow unless only the cell list ran out (a list without bits: an overflow they do not record)
         slots_ran_out = bool(code & int(pec.NEIGHBOR_LIST_OVERFLOW)) or not code & int(pec.CELL_LIST_OVERFLOW)
         extra = slot_growth(old, tries) if slots_ran_out else 0
@@ -505,7 +511,7 @@ class NeighborSearch(eqx.Module):
             k = int(filling(internal))
             cell_capacity = int(k * self.cell_capacity_multiplier) + extra_capacity
             if self.strained_cells:  # see neighbor_search
-                cell_capacity = max(cell_capacity, (int(round(k ** (1.0 / internal.shape[1]))) + 1) ** internal.shape[1])
+                cell_capacity = max(cell_capacity, _strained_cell_count(k, internal.shape[1], 1))
         candidates = 3 ** internal.shape[1] * cell_capacity
         occupied = int(occupancy(internal, cell_capacity))
         slots = min(max(int(occupied * self.capacity_multiplier), min_slots) + extra_capacity, candidates, n - 1)

@@ -196,8 +196,8 @@ class ConjugateGradient(LinearSolver):
     derivative solves do not take that absolute floor: an adjoint right-hand side (reverse mode) is the
     loss's sensitivity, in the loss's units, and a floor in the forward system's units stopped every adjoint
     solve whose rhs fell below it at zero: the projection rollout's gradient of ``test_rollout``'s tank
-    loss scaled by 1e-6 differed from 1e-6 times the gradient by up to 5 times its size at tol 1e-6 and by
-    1.8 times at tol 1e-10 (measured 2026-12-22, before this rule). So the solves are written homogeneous in
+    loss scaled by 1e-6 differed from 1e-6 times the gradient by up to 9.7 times its size at tol 1e-6 (scaled
+    by 1e-12, by up to 1.8 times at tol 1e-10) (measured 2026-12-22, before this rule). So the solves are written homogeneous in
     their rhs, through our own ``lax.custom_linear_solve``: the forward one at the relative tolerance
     :math:`\mathrm{tol}\,\max(1, s/|b_0|)`, the same rule at the forward rhs :math:`b_0` and a
     scale-free one for the tangents of forward mode that reuse it; the adjoint at ``tol`` relative to its
