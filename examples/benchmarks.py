@@ -452,6 +452,9 @@ def _measure_throughput(method: str, n: int, dim: int, steps: int, repeats: int,
 
     keep_freed_memory()  # as the vsph command does (its own process: before the first computation)
     import jax
+
+    if dtype == "float64":  # a fresh process (see throughput): its own 64-bit mode
+        jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
 
     from vsph_jax import driver, scenes
@@ -1058,6 +1061,10 @@ def main(argv=None):
                                                                  "runs in OUT/bench_chart.json")
     ap.add_argument("--out", type=Path, default=RESULTS)
     args = ap.parse_args(argv)
+    import jax
+
+    if args.dtype == "float64":  # JAX's 64-bit mode before any computation (scenes.build refuses float64 without it)
+        jax.config.update("jax_enable_x64", True)
     from vsph_jax.hostmemory import keep_freed_memory
     keep_freed_memory()  # XLA's freed host buffers kept for reuse, before the first computation
     args.out.mkdir(parents=True, exist_ok=True)

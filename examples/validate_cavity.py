@@ -63,6 +63,10 @@ def main(argv=None):
                     help="scene override as for `vsph run --set` (e.g. projection=standard); repeatable")
     ap.add_argument("--out", type=Path, default=HERE / "results")
     args = ap.parse_args(argv)
+    import jax
+
+    if args.dtype == "float64":  # JAX's 64-bit mode before any computation (scenes.build refuses float64 without it)
+        jax.config.update("jax_enable_x64", True)
     from vsph_jax.hostmemory import keep_freed_memory
     keep_freed_memory()  # XLA's freed host buffers kept for reuse, before the first computation
     import jax.numpy as jnp

@@ -98,6 +98,10 @@ def main(argv=None):
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="scene field override for every run, as vsph run --set (e.g. constraint=position)")
     args = ap.parse_args(argv)
+    import jax
+
+    if args.dtype == "float64":  # JAX's 64-bit mode before any computation (scenes.build refuses float64 without it)
+        jax.config.update("jax_enable_x64", True)
     from vsph_jax.hostmemory import keep_freed_memory
     keep_freed_memory()  # XLA's freed host buffers kept for reuse, before the first computation
     from vsph_jax.scenes import parse_overrides

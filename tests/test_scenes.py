@@ -189,6 +189,25 @@ def test_no_fluid_and_overlapping_walls_are_refused():
     assert scenes.build_from_particles(scene, fluid, np.zeros_like(fluid), obstacle).n_wall == obstacle.shape[0]
 
 
+def test_a_dtype_jax_would_truncate_is_refused():
+    """float64 without JAX's 64-bit mode is float32 with only a warning; examples/validate_taylor_green.py
+    --dtype float64 ran in float32 that way until 2026-12-22. The suite runs in 64-bit mode (conftest)."""
+    import jax
+
+    scene = dataclasses.replace(scenes.preset("taylor_green"), dx=0.1)
+    assert scenes.build(scene, dtype=jnp.float64).state.position.dtype == jnp.float64
+    with jax.enable_x64(False):
+        with pytest.raises(scenes.SceneError, match=r"dtype='float64' .*64-bit mode is off.*jax_enable_x64"):
+            scenes.build(scene, dtype=jnp.float64)
+        with pytest.raises(scenes.SceneError, match="dtype='float64'"):
+            scenes.build_from_particles(scene, np.zeros((1, 2)) + 0.5, np.zeros((1, 2)), dtype="float64")
+        assert scenes.build(scene, dtype=jnp.float32).state.position.dtype == jnp.float32
+    with pytest.raises(scenes.SceneError, match="dtype='int32'.*floating"):
+        scenes.build(scene, dtype=jnp.int32)
+    with pytest.raises(scenes.SceneError, match="dtype='banana'.*floating"):
+        scenes.build(scene, dtype="banana")
+
+
 def test_toml_nan_inf_wrong_type_and_unknown_keys(tmp_path):
     def toml(body):
         path = tmp_path / "s.toml"

@@ -27,6 +27,7 @@ import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -40,7 +41,7 @@ from .projection import STABILIZATION
 from .shifting import SCALES as SHIFT_SCALES
 from .shifting import ParticleShifting
 
-__all__ = ["Scene", "Setup", "SceneError", "PRESETS", "preset", "build", "build_from_particles", "load_toml", "apply_overrides",
+__all__ = ["Scene", "Setup", "SceneError", "PRESETS", "preset", "build", "build_from_particles", "check_dtype", "load_toml", "apply_overrides",
            "scene_to_dict", "scene_from_dict", "taylor_green_velocity", "taylor_green_errors"]
 
 KERNELS = {"cubic_spline": CubicSpline, "wendland_c2": WendlandC2}
@@ -202,6 +203,21 @@ class Scene:
 
 def _fail(scene_name, field_name, value, allowed):
     raise SceneError(f"scene {scene_name!r}: {field_name}={value!r} is invalid; {allowed}")
+
+
+def check_dtype(scene_name, dtype) -> None:
+    """A floating dtype that JAX will keep: float64 without JAX's 64-bit mode is truncated to float32 with
+    only a warning (a run asked for in float64 would be float32 throughout), so it is an error here."""
+    try:
+        dt = np.dtype(dtype)
+    except TypeError:
+        _fail(scene_name, "dtype", dtype, "expected a floating dtype: float32 or float64")
+    if not np.issubdtype(dt, np.floating):
+        _fail(scene_name, "dtype", dt.name, "expected a floating dtype: float32 or float64")
+    if jax.dtypes.canonicalize_dtype(dt) != dt:
+        _fail(scene_name, "dtype", dt.name, "JAX's 64-bit mode is off, so JAX would truncate it to "
+              f"{jax.dtypes.canonicalize_dtype(dt).name}: call jax.config.update('jax_enable_x64', True) before any "
+              "computation (or set JAX_ENABLE_X64=1), or ask for float32")
 
 
 def _finite_number(x) -> bool:
@@ -748,6 +764,7 @@ def build(scene: Scene, dtype=jnp.float32, method: str = "wcsph") -> Setup:
     reference_speed``; see :func:`vsph_jax.projection.compliance`); the time step comes from the
     advective, viscous and body-force limits (no acoustic limit: the pressure is implicit).
     """
+    check_dtype(scene.name, dtype)
     kernel = make_kernel(scene)
     # an incompressible projection starts at rest density: its hydrostatic pressure comes from the
     # starting solve (projection's init_fn), and a compressed lattice would be a density error, which the
@@ -777,6 +794,7 @@ def build_from_particles(scene: Scene, fluid_position, fluid_velocity, wall_posi
     """
     if method not in METHODS:
         _fail(scene.name, "method", method, "allowed: " + ", ".join(map(repr, METHODS)))
+    check_dtype(scene.name, dtype)
     d = scene.dim
     fluid_position = np.asarray(fluid_position, np.float64).reshape(-1, d)
     fluid_velocity = np.asarray(fluid_velocity, np.float64).reshape(-1, d)
