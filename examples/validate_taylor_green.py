@@ -2,8 +2,9 @@
 
 Periodic unit box, U = 1, Re = 100: u = -U e^{bt} cos kx sin ky, v = U e^{bt} sin kx cos ky,
 b = -8 pi^2 / Re. For each method and resolution the script records, at every frame, the error of
-the maximum speed against e^{bt} and the L2 velocity error relative to the analytic field, up to
-``--t-end``. A run that fails (the solver's own fault detection: NaN, density error, CG not
+the maximum speed against e^{bt}, of the analytic mode's least-squares amplitude (how fast the vortex
+itself decays, which particle noise hardly moves: ``scenes.taylor_green_errors``) and the L2 velocity
+error relative to the analytic field, up to ``--t-end``. A run that fails (the solver's own fault detection: NaN, density error, CG not
 converging) is a result: its time and reason are recorded and the script goes on.
 
 One command per run: ``vsph run taylor_green --method wcsph --dx 0.02``. Writes
@@ -44,7 +45,8 @@ def run(method, n, t_end, dtype, overrides=None):
         failure = {"reason": err.reason, "step": err.step, "time": err.time}
     return {"method": method, "n": n, "particles": setup.n_fluid, "wall_time_s": time.perf_counter() - t0,
             "failure": failure, "neighbor": neighbor, "frames": rows,
-            "max_abs_speed_error": max((abs(r["max_speed_error"]) for r in rows), default=None)}
+            "max_abs_speed_error": max((abs(r["max_speed_error"]) for r in rows), default=None),
+            "max_abs_amplitude_error": max((abs(r["amplitude_error"]) for r in rows), default=None)}
 
 
 def main(argv=None):
@@ -81,6 +83,7 @@ def main(argv=None):
             runs.append(r)
             last = r["frames"][-1]
             print(f"{method} {n}x{n}: up to t = {last['time']:.2f} max |speed error| {r['max_abs_speed_error']:.3f}, "
+                  f"(mode amplitude {r['max_abs_amplitude_error']:.3f}), "
                   f"L2 at the end {last['l2_error']:.3f}, failure {r['failure']}, {r['wall_time_s']:.1f} s", flush=True)
     args.out.mkdir(parents=True, exist_ok=True)
     stem = args.out / ("validate_taylor_green" + ("_shifting" if "shifting" in overrides else "")
@@ -96,10 +99,12 @@ def main(argv=None):
     for r in runs:
         t = [f["time"] for f in r["frames"]]
         label = f"{r['method']} {r['n']}x{r['n']}" + (" (failed)" if r["failure"] else "")
-        a1.semilogy(t, [abs(f["max_speed_error"]) + 1e-6 for f in r["frames"]], label=label)
+        line, = a1.semilogy(t, [abs(f["max_speed_error"]) + 1e-6 for f in r["frames"]], label=label)
+        a1.semilogy(t, [abs(f["amplitude_error"]) + 1e-6 for f in r["frames"]], ":", color=line.get_color(),
+                    label=f"{label}: the mode's amplitude")
         a2.semilogy(t, [f["l2_error"] + 1e-6 for f in r["frames"]], label=label)
     a1.axhline(0.02, color="k", ls=":", lw=1)
-    a1.set(xlabel="t", ylabel="|max speed / e^{bt} - 1|", title="Taylor-Green, Re = 100")
+    a1.set(xlabel="t", ylabel="|max speed / e^{bt} - 1|, dotted: |amplitude / e^{bt} - 1|", title="Taylor-Green, Re = 100")
     a2.set(xlabel="t", ylabel="L2 velocity error (relative)")
     a1.legend(fontsize=8)
     fig.tight_layout()

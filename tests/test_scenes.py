@@ -309,6 +309,11 @@ def test_taylor_green_errors_compare_the_staggered_velocity_at_the_step_midpoint
     assert err["l2_error"] == pytest.approx(0.02, rel=1e-9)
     peak = np.max(np.linalg.norm(v, axis=1)) / decay
     assert err["max_speed_error"] == pytest.approx(1.02 * peak - 1.0, rel=1e-9)
+    assert err["amplitude_error"] == pytest.approx(0.02, rel=1e-9)
+    # noise across particles raises the maximum speed, hardly the mode's amplitude
+    noise = 0.03 * decay * np.random.default_rng(0).standard_normal(v.shape)
+    noisy = scenes.taylor_green_errors(scene, dict(frame, velocity=v + noise, position=mid + 0.5 * dt * (v + noise)))
+    assert abs(noisy["amplitude_error"]) < 0.01 < noisy["max_speed_error"]
     frame.update(position=mid + 0.5 * dt * v, velocity=v)
     assert scenes.taylor_green_errors(scene, frame)["l2_error"] < 1e-12
     lagged = scenes.taylor_green_errors(scene, {k: frame[k] for k in frame if k != "dt"})["l2_error"]

@@ -616,14 +616,21 @@ def taylor_green_errors(scene: Scene, frame: dict) -> dict:
     level at 50 x 50 (dt = 0.017, the validation's settings; 2026-12-18), a term proportional to dt that penalised large steps in the speed-accuracy
     chart. The time is :math:`t_n`: the start takes the given field as :math:`v^{-1/2}`, so the viscous decay
     of the velocities runs half a step ahead (L2 0.0086 at the same frame with :math:`t_n - \Delta t/2`,
-    the difference a uniform 0.66 % in amplitude)."""
+    the difference a uniform 0.66 % in amplitude).
+
+    A third, ``amplitude_error``, :math:`(\sum_a v_a\cdot u_a / \sum_a |u_a|^2) - 1`: the least-squares
+    amplitude of the analytic mode in the particles' velocities against its decay, i.e. how fast the vortex
+    itself decays. Velocity noise across particles hardly moves it (orthogonal to the mode on average),
+    while it raises the maximum speed: the max-speed error is about the amplitude's error plus the largest
+    fluctuation near the field's peak, so the two together tell decay from noise."""
     fluid = np.asarray(frame["kind"]) == 0
     x = np.asarray(frame["position"], np.float64)[fluid]
     v = np.asarray(frame["velocity"], np.float64)[fluid]
     t = float(frame["time"])
     u = taylor_green_velocity(scene, x - 0.5 * float(frame.get("dt", 0.0)) * v, t)
     return {"max_speed_error": float(np.max(np.linalg.norm(v, axis=1))) / _taylor_green_amplitude(scene, t) - 1.0,
-            "l2_error": math.sqrt(np.sum((v - u) ** 2) / np.sum(u**2))}
+            "l2_error": math.sqrt(np.sum((v - u) ** 2) / np.sum(u**2)),
+            "amplitude_error": float(np.sum(v * u) / np.sum(u**2)) - 1.0}
 
 
 def _hydrostatic_compression(scene: Scene, pos: np.ndarray, top: float) -> np.ndarray:
