@@ -214,9 +214,10 @@ def check_dtype(scene_name, dtype) -> None:
         _fail(scene_name, "dtype", dtype, "expected a floating dtype: float32 or float64")
     if not np.issubdtype(dt, np.floating):
         _fail(scene_name, "dtype", dt.name, "expected a floating dtype: float32 or float64")
-    if jax.dtypes.canonicalize_dtype(dt) != dt:
+    kept = jax.dtypes.canonicalize_dtype(dt)  # what JAX makes of it under the current 64-bit mode
+    if kept != dt:
         _fail(scene_name, "dtype", dt.name, "JAX's 64-bit mode is off, so JAX would truncate it to "
-              f"{jax.dtypes.canonicalize_dtype(dt).name}: call jax.config.update('jax_enable_x64', True) before any "
+              f"{kept.name}: call jax.config.update('jax_enable_x64', True) before any "
               "computation (or set JAX_ENABLE_X64=1), or ask for float32")
 
 
