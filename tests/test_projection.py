@@ -145,7 +145,7 @@ def test_step_force_equals_grad_of_lagrangian_terms(tank):
     @jax.jit
     def both(x, v, P):
         ps = pressure_system(x, system, pairs, 1e-3, 0.95)
-        got = explicit_force(x, v, P, system, pairs, ps)
+        got = explicit_force(x, v, P, system, ps)
         want = -jax.grad(lambda y: external_energy(y, system) + pressure_energy(y, P, system, pairs, x))(x)
         return got, want - jax.grad(rayleigh_dissipation, argnums=1)(x, v, system, pairs, ps.rho)
 

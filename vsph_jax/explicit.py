@@ -57,8 +57,13 @@ with the densities of x; w . F is the rate of the Lagrangian along a virtual dis
 the dissipation along a virtual velocity w). Reverse over forward, evaluated from the step's inputs
 alone: no intermediate of the force pass is stored, so a plain rollout gradient keeps only the states
 and pair lists (about 0.13 MiB a step for 400 particles) and never recomputes a forward block. Both
-directional derivatives start from the same positions, so the pair geometry and the densities are
-evaluated once. (Until 2026-12-16 this was forward over reverse, ``jax.jvp`` in e of
+directional derivatives start from the same positions, and they share one pair geometry and one density
+(:func:`~vsph_jax.lagrangian.lagrangian_and_geometry` hands them to
+:func:`~vsph_jax.lagrangian.dissipation_of_geometry`), so reverse mode transposes each once; the forward force
+shares them the same way. (Until 2026-12-22 the dissipation built its own geometry and density: XLA merges
+such duplicates in a forward pass, but reverse mode transposes each copy, 11 scatters against 6 in the
+adjoint; measured at 400 particles, float64, one process: the adjoint of one force 1.29-1.36 against
+1.92-1.95 ms, the default adjoint's 1.27-1.42 against 2.02-2.08 ms, the forward unchanged.) (Until 2026-12-16 this was forward over reverse, ``jax.jvp`` in e of
 ``jax.grad`` of :math:`L(x + e w, v) - R(x, v + e w, \rho(x))`: the same numbers to 1e-14, but the
 geometry at :math:`x + e w` and at x were two computations; measured 3.49 against 2.90 rollouts for
 a gradient, 20 x 20, 100 steps, one core.) The densities, also returned
@@ -80,8 +85,8 @@ import jax
 import jax.numpy as jnp
 
 from .diagnostics import step_stats
-from .lagrangian import (System, density, kinetic_energy, lagrangian, potential_of_density, pressure,
-                         rayleigh_dissipation)
+from .lagrangian import (System, density, dissipation_of_geometry, kinetic_energy, lagrangian_and_geometry,
+                         potential_of_density, pressure)
 from .neighbors import NeighborList, NeighborSearch, did_overflow, pairs_of
 from .particles import State
 
@@ -89,10 +94,10 @@ __all__ = ["central_difference", "ADJOINTS"]
 
 
 def _force_value(x, v, system: System, pairs):
-    """F(x, v) = dL/dx - dR/dv at densities rho(x) (autodiff); returns (F, rho)."""
-    (_, rho), force = jax.value_and_grad(lagrangian, argnums=0, has_aux=True)(x, v, system, pairs)
+    """F(x, v) = dL/dx - dR/dv at densities rho(x) (autodiff, one pair geometry for both); returns (F, rho)."""
+    force, (geom, rho) = jax.grad(lagrangian_and_geometry, argnums=0, has_aux=True)(x, v, system, pairs)
     if system.model.dissipation:
-        force = force - jax.grad(rayleigh_dissipation, argnums=1)(x, v, system, pairs, rho)
+        force = force - jax.grad(dissipation_of_geometry, argnums=1)(geom, v, system, rho)
     return force, rho
 
 
@@ -114,10 +119,10 @@ def _symmetric_force_bwd(residuals, cotangents, perturbed, args, pairs):
     def w_dot_force(diff):
         # w . F(theta) = D_x L(x, v)[w] - D_v R(x, v, rho(x))[w]; its gradient in theta is w^T dF/dtheta
         x, v, system = eqx.combine(diff, static)
-        rate = jax.jvp(lambda y: lagrangian(y, v, system, pairs)[0], (x,), (w,))[1]
-        if system.model.dissipation:
-            rho = density(x, system, pairs)
-            rate = rate - jax.jvp(lambda u: rayleigh_dissipation(x, u, system, pairs, rho), (v,), (w,))[1]
+        _, rate, (geom, rho) = jax.jvp(lambda y: lagrangian_and_geometry(y, v, system, pairs), (x,), (w,),
+                                       has_aux=True)
+        if system.model.dissipation:  # at the same geometry and densities: reverse mode transposes them once
+            rate = rate - jax.jvp(lambda u: dissipation_of_geometry(geom, u, system, rho), (v,), (w,))[1]
         return rate
 
     zeros = jax.tree_util.tree_map(jnp.zeros_like, diff)

@@ -81,8 +81,10 @@ __all__ = [
     "potential_energy",
     "potential_of_density",
     "lagrangian",
+    "lagrangian_and_geometry",
     "discrete_lagrangian",
     "rayleigh_dissipation",
+    "dissipation_of_geometry",
     "pressure",
     "density",
     "fluid_pairs",
@@ -304,9 +306,15 @@ class System(eqx.Module):
 # ----------------------------------------------------------------------- energies
 def density(position, system: System, pairs: Pairs) -> jax.Array:
     """Summation density of eq. (4) with the wall offset."""
-    geom = pair_geometry(position, pairs, system.space, system.model.kernel, system.model.h)
-    return density_from_geometry(geom, system.particles.mass, system.model.kernel, system.model.h,
-                                 system.particles.density_offset)
+    return _geometry_and_density(position, system, pairs)[1]
+
+
+def _geometry_and_density(position, system: System, pairs: Pairs):
+    """The pairs' geometry at ``position`` and the summation density (eq. 4, wall offset) built from it."""
+    model = system.model
+    geom = pair_geometry(position, pairs, system.space, model.kernel, model.h)
+    return geom, density_from_geometry(geom, system.particles.mass, model.kernel, model.h,
+                                       system.particles.density_offset)
 
 
 def fluid_pairs(pairs: Pairs, particles: Particles) -> jax.Array:
@@ -451,8 +459,18 @@ def potential_energy(position, system: System, pairs: Pairs):
 
 def lagrangian(position, velocity, system: System, pairs: Pairs):
     r"""L(x_n, v^{n+1/2}) = K(v^{n+1/2}) - Pi(x_n): the integrand of eq. (6); returns (L, rho)."""
-    pi, rho = potential_energy(position, system, pairs)
-    return kinetic_energy(velocity, system.particles) - pi, rho
+    value, (_, rho) = lagrangian_and_geometry(position, velocity, system, pairs)
+    return value, rho
+
+
+def lagrangian_and_geometry(position, velocity, system: System, pairs: Pairs):
+    r""":func:`lagrangian` with the pair geometry it was built from: returns (L, (geom, rho)).
+
+    For a caller that also evaluates the dissipation at ``position`` (:func:`dissipation_of_geometry`): the two
+    then share one geometry and one density, so reverse mode transposes each once, not once per term (the
+    explicit step's force and its adjoint, :mod:`vsph_jax.explicit`)."""
+    geom, rho = _geometry_and_density(position, system, pairs)
+    return kinetic_energy(velocity, system.particles) - potential_of_density(position, rho, system), (geom, rho)
 
 
 def _step_velocity(x_n, x_next, system: System, dt):
@@ -468,8 +486,15 @@ def discrete_lagrangian(x_n, x_next, system: System, pairs: Pairs, dt) -> jax.Ar
 
 def rayleigh_dissipation(position, velocity, system: System, pairs: Pairs, rho) -> jax.Array:
     """Sum of the model's Rayleigh functions R(x, v) at densities ``rho``."""
-    model = system.model
-    if not model.dissipation:
+    if not system.model.dissipation:
         return jnp.zeros((), velocity.dtype)
-    geom = pair_geometry(position, pairs, system.space, model.kernel, model.h)
-    return sum(term(geom, velocity, rho, system.particles, model) for term in model.dissipation)
+    model = system.model
+    return dissipation_of_geometry(pair_geometry(position, pairs, system.space, model.kernel, model.h), velocity,
+                                   system, rho)
+
+
+def dissipation_of_geometry(geom: PairGeometry, velocity, system: System, rho) -> jax.Array:
+    """:func:`rayleigh_dissipation` at the configuration of a precomputed pair geometry."""
+    if not system.model.dissipation:
+        return jnp.zeros((), velocity.dtype)
+    return sum(term(geom, velocity, rho, system.particles, system.model) for term in system.model.dissipation)

@@ -140,10 +140,11 @@ import jax
 import jax.numpy as jnp
 import jax.scipy.sparse.linalg as jsl
 
-from .density import DensityJacobian, density_from_geometry, density_jacobian, pair_geometry, support_pairs
+from .density import (DensityJacobian, PairGeometry, density_from_geometry, density_jacobian, pair_geometry,
+                      support_pairs)
 from .diagnostics import step_stats
 from .lagrangian import (System, constraint_density, density, external_energy, fluid_pairs, kinetic_energy,
-                         pressure_energy_of_density, rayleigh_dissipation)
+                         dissipation_of_geometry, pressure_energy_of_density)
 from .neighbors import NeighborList, NeighborSearch, did_overflow, mark_slots_overflow, pairs_of
 from .particles import State
 
@@ -289,6 +290,7 @@ class PressureSystem(eqx.Module):
     stab_w: jax.Array          # pair weights beta * (-W'(r)/r) >= 0, zero for inactive pairs
     stab_row: jax.Array        # sum_b beta_ab
     jacobian: DensityJacobian  # G at x_n, wall-wall pairs excluded (constraint_density's derivative)
+    geometry: PairGeometry     # the pairs' geometry at x_n (the predictor's dissipation shares it)
 
     def expand(self, y):
         return y[self.representative]
@@ -388,7 +390,7 @@ def pressure_system(position, system: System, pairs, dt, free_surface_threshold,
     return PressureSystem(rho=rho, weight=weight, inv_mass=inv_mass, representative=rep, unknown=unknown,
                           constrained=constrained, dt=jnp.asarray(dt, position.dtype),
                           compliance=ps_compliance(system, dt, rep), particle_diagonal=diag_a, stab_w=stab_w,
-                          stab_row=pairs.sum_over_j(stab_w), jacobian=jac)
+                          stab_row=pairs.sum_over_j(stab_w), jacobian=jac, geometry=geom)
 
 
 def _stabilization_weights(geom, system, pairs, diag_a, gamma):
@@ -411,7 +413,7 @@ def ps_compliance(system, dt, rep):
     return jax.ops.segment_sum(c, rep, num_segments=c.shape[0])
 
 
-def explicit_force(x, v, p, system, pairs, ps):
+def explicit_force(x, v, p, system, ps):
     """-grad of the external and pressure potentials and of the Rayleigh function at x_n.
 
     The pressure potential's gradient is ``jax.grad`` of :func:`pressure_energy` by the chain
@@ -423,7 +425,8 @@ def explicit_force(x, v, p, system, pairs, ps):
     if p is not None:
         force = force - ps.jacobian.vjp(jax.grad(pressure_energy_of_density)(ps.rho, p, system))
     if system.model.dissipation:
-        force = force - jax.grad(rayleigh_dissipation, argnums=1)(x, v, system, pairs, ps.rho)
+        # at the pressure system's geometry: reverse mode (gradients through rollouts) transposes it once
+        force = force - jax.grad(dissipation_of_geometry, argnums=1)(ps.geometry, v, system, ps.rho)
     return force
 
 
@@ -626,7 +629,7 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
         # when a list overflows, so a truncated selection here would stay in P^{-1/2} (review, 2026-12-17)
         pairs = pairs_of(nbrs)
         ps = pressure_system(x, system, pairs, dt, free_surface_threshold, stabilization)
-        force = explicit_force(x, v, None, system, pairs, ps)
+        force = explicit_force(x, v, None, system, ps)
         fluid = system.particles.fluid[:, None]
         v_tilde = jnp.where(fluid, v + dt * force / system.particles.mass[:, None], v)
         diagonal = ps.jacobi_diagonal()
@@ -656,7 +659,7 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
         ps = pressure_system(x, system, pairs, dt, free_surface_threshold, stabilization)
         slv = get_solver(x.dtype)
         # eq. (32): forces of the Lagrangian (23) at x_n with P^{n-1/2} frozen, and viscosity
-        force = explicit_force(x, v, p_old if incremental else None, system, pairs, ps)
+        force = explicit_force(x, v, p_old if incremental else None, system, ps)
         v_tilde = jnp.where(fluid, v + dt * force / particles.mass[:, None], v)
 
         scale = rhs_scale(ps, system, jnp.linalg.norm(v_tilde, axis=-1) + jnp.linalg.norm(v, axis=-1))
