@@ -720,7 +720,7 @@ def profile(args) -> dict:
             return ps.rho, ps.jacobi_diagonal(), ps.stab_w
 
         def rhs_of(ps, x, nb, with_scale=False):
-            force = P.explicit_force(x, v, p, system, pairs_at(x, nb), ps)
+            force = P.explicit_force(x, v, p, system, ps)
             fluid = system.particles.fluid[:, None]
             vt = jnp.where(fluid, v + dt * force / system.particles.mass[:, None], v)
             b = ps.restrict(ps.weight * ps.density_rate(vt + v))

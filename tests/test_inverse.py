@@ -9,6 +9,7 @@ import optax
 import pytest
 
 from vsph_jax import inverse
+from vsph_jax.neighbors import slot_growth
 from vsph_jax.rollout import RolloutError
 
 
@@ -22,6 +23,12 @@ class Search:
     def allocate(self, position, extra_capacity=0):
         return Nbrs(idx=jnp.zeros((1, self.base + extra_capacity), jnp.int32))
 
+    def reallocate(self, position, overflowed, tries):
+        # the slots grow as NeighborSearch.reallocate's do (from the list that ran out); fit must pass that list
+        assert isinstance(overflowed, Nbrs) and tries >= 1, (overflowed, tries)
+        slots = overflowed.idx.shape[1]
+        return self.allocate(position, extra_capacity=slots - self.base + slot_growth(slots, tries))
+
 
 class State(eqx.Module):
     position: jax.Array
@@ -29,6 +36,7 @@ class State(eqx.Module):
 
 class Traj(eqx.Module):
     state: State
+    nbrs: Nbrs
     value: jax.Array
     overflow: jax.Array
     nonfinite: jax.Array
@@ -47,7 +55,7 @@ def make_rollout(reach_of, executions, nan_above=None):
         value = (x - 3.0) ** 2 + 0.25 * (x - 3.0) ** 4
         if nan_above is not None:
             value = jnp.where(x > nan_above, jnp.nan, value)
-        return Traj(state=state, value=value, overflow=x > reach_of(nbrs.idx.shape[1]),
+        return Traj(state=state, nbrs=nbrs, value=value, overflow=x > reach_of(nbrs.idx.shape[1]),
                     nonfinite=~jnp.isfinite(value), solver_failed=jnp.zeros((), bool))
 
     return rollout_fn
@@ -100,7 +108,7 @@ def test_fit_stops_when_the_line_search_finds_no_decrease():
         x = state.position[0, 0]
         jax.debug.callback(lambda: executions.append(1))
         value = (x - 3.0) ** 2 + 0.25 * (x - 3.0) ** 4 + 1e-2 * jax.lax.stop_gradient(1.5 + jnp.sin(1e7 * x))
-        return Traj(state=state, value=value, overflow=jnp.zeros((), bool), nonfinite=~jnp.isfinite(value),
+        return Traj(state=state, nbrs=nbrs, value=value, overflow=jnp.zeros((), bool), nonfinite=~jnp.isfinite(value),
                     solver_failed=jnp.zeros((), bool))
 
     result = run_fit(rollout_fn)

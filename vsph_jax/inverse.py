@@ -50,7 +50,7 @@ from .lagrangian import ArtificialViscosity as _AV
 from .lagrangian import MorrisViscosity, QuadraticEnergy, System, TaitEnergy
 from .neighbors import NeighborSearch
 from .particles import State
-from .rollout import MAX_REALLOCATIONS, RolloutError, _grow, check
+from .rollout import MAX_REALLOCATIONS, RolloutError, check
 
 __all__ = ["Parameter", "InitialPosition", "InitialVelocity", "WallVelocity", "Viscosity", "ArtificialViscosity",
            "Gravity", "BodyForce", "BulkModulus", "RestDensity", "SmoothingLength", "apply", "FitResult", "fit",
@@ -297,7 +297,9 @@ def fit(rollout_fn: Callable, apply_fn: Callable, loss_fn: Callable, theta, stat
     first trial). So that the stored value can be trusted, the line search's loss is ``inf`` where
     its rollout overflowed the neighbour list, went non-finite or (``check_solver``) missed its
     solver tolerance: it never accepts such a point, and steps shorter. A trial that overflowed
-    also gives the list more room for the iterations after it (at most
+    also gives the list more room for the iterations after it, by the driver's rule
+    (:meth:`~vsph_jax.neighbors.NeighborSearch.reallocate` with the list the trial returned: what ran out
+    grows, at theta's initial positions; so does an overflow of the loop's own evaluation) (at most
     ``rollout.MAX_REALLOCATIONS`` times in a fit; then :class:`~vsph_jax.rollout.RolloutError`
     asks for a larger ``extra_capacity``). A stored value that is not finite (no trial was) is
     evaluated anew. The loop stops, keeping theta, where the line search's accepted point does not
@@ -342,6 +344,8 @@ def fit(rollout_fn: Callable, apply_fn: Callable, loss_fn: Callable, theta, stat
         with jax.default_device(current["device"]):
             (loss, traj), grad = value_and_grad(th, current["nbrs"])
         trials.append(bool(traj.overflow))
+        if trials[-1]:
+            current["overflowed"] = traj.nbrs  # its error bits say what ran out (NeighborSearch.reallocate)
         bad = bool(traj.overflow) or bool(traj.nonfinite) or (check_solver and bool(traj.solver_failed))
         return np.asarray(np.inf if bad else loss, current["loss_dtype"]), jax.tree_util.tree_map(np.asarray, grad)
 
@@ -367,9 +371,13 @@ def fit(rollout_fn: Callable, apply_fn: Callable, loss_fn: Callable, theta, stat
             return optimizer.update(grad, opt_state, theta, value=loss, grad=grad, value_fn=guarded)
         return optimizer.update(grad, opt_state, theta)
 
-    def allocate(th, extra):
-        s, _ = apply_fn(th, state, system)
-        return search.allocate(s.position, extra_capacity=extra)
+    def position_at(th):
+        return apply_fn(th, state, system)[0].position
+
+    def reallocate(th, overflowed, tries):
+        """The driver's rule (:meth:`~vsph_jax.neighbors.NeighborSearch.reallocate`): grow what ran out in the
+        list ``overflowed`` returned by an overflowed rollout, allocated at theta's initial positions."""
+        return search.reallocate(position_at(th), overflowed, tries)
 
     def stored(opt_state):
         """The (value, grad) a line search kept for its accepted point, or None."""
@@ -386,7 +394,7 @@ def fit(rollout_fn: Callable, apply_fn: Callable, loss_fn: Callable, theta, stat
     # init scalars give the compiled update other input types than its own outputs, and it was compiled
     # again at the next iterations (measured: three compiles of 7.7-8.2 s in the small gravity fit)
     theta = _strongly_typed(jax.tree_util.tree_map(jnp.asarray, theta))
-    nbrs = allocate(theta, extra_capacity)
+    nbrs = search.allocate(position_at(theta), extra_capacity=extra_capacity)
     opt_state = _strongly_typed(optimizer.init(theta))
     history = []
     evaluations = grown = 0
@@ -404,7 +412,7 @@ def fit(rollout_fn: Callable, apply_fn: Callable, loss_fn: Callable, theta, stat
                 if retry == MAX_REALLOCATIONS:
                     raise RolloutError(f"fit: neighbour list still overflows after {MAX_REALLOCATIONS} "
                                        f"reallocations at iteration {it}")
-                nbrs = allocate(theta, extra_capacity + _grow(nbrs, retry + 1))
+                nbrs = reallocate(theta, traj.nbrs, retry + 1)
             check(traj, check_solver=check_solver)
             dtype = traj.state.position.dtype
             current["loss_dtype"] = dtype
@@ -432,7 +440,7 @@ def fit(rollout_fn: Callable, apply_fn: Callable, loss_fn: Callable, theta, stat
                                    f"after {MAX_REALLOCATIONS} reallocations; pass a larger extra_capacity "
                                    f"(now {extra_capacity})")
             grown += 1
-            nbrs = allocate(theta, extra_capacity + _grow(nbrs, grown))
+            nbrs = reallocate(theta, current["overflowed"], grown)
         reuse = stored(new_state)
         if reuse is not None and not finite(*reuse):
             reuse = None  # no finite trial (non-finite rollouts, a missed solver tolerance): evaluate anew

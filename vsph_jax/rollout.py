@@ -73,7 +73,7 @@ import numpy as np
 
 from .diagnostics import StepStats
 from .lagrangian import System
-from .neighbors import NeighborList, NeighborSearch, slot_growth
+from .neighbors import NeighborList, NeighborSearch
 from .particles import State
 
 __all__ = ["GradientStrategy", "Plain", "Checkpointed", "Trajectory", "rollout", "run", "RolloutError",
@@ -253,12 +253,6 @@ def rollout(step_fn: Callable, n_steps: int, observe: Callable | None = None, ev
 # ----------------------------------------------------------------------- host side
 class RolloutError(RuntimeError):
     """A rollout failed in a way reallocation cannot fix; the message says which and where."""
-
-
-def _grow(nbrs, retries):
-    """inverse.fit's growth (its line search's trials report that they overflowed, not what ran out): a quarter of
-    the slots, at least 4, times ``retries``, through jax-md's single extra capacity (both capacities grow)."""
-    return slot_growth(int(np.shape(nbrs.idx)[-1]), retries)
 
 
 def run(rollout_fn: Callable, state: State, system: System, dt, search: NeighborSearch, nbrs=None,
