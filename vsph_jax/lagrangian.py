@@ -87,6 +87,7 @@ __all__ = [
     "dissipation_of_geometry",
     "pressure",
     "density",
+    "geometry_and_density",
     "fluid_pairs",
     "constraint_density",
     "pressure_energy",
@@ -306,11 +307,12 @@ class System(eqx.Module):
 # ----------------------------------------------------------------------- energies
 def density(position, system: System, pairs: Pairs) -> jax.Array:
     """Summation density of eq. (4) with the wall offset."""
-    return _geometry_and_density(position, system, pairs)[1]
+    return geometry_and_density(position, system, pairs)[1]
 
 
-def _geometry_and_density(position, system: System, pairs: Pairs):
-    """The pairs' geometry at ``position`` and the summation density (eq. 4, wall offset) built from it."""
+def geometry_and_density(position, system: System, pairs: Pairs):
+    """The pairs' geometry at ``position`` and the summation density (eq. 4, wall offset) built from it, for a
+    caller that evaluates more pair sums at ``position`` (the pressure system, the dissipation)."""
     model = system.model
     geom = pair_geometry(position, pairs, system.space, model.kernel, model.h)
     return geom, density_from_geometry(geom, system.particles.mass, model.kernel, model.h,
@@ -469,7 +471,7 @@ def lagrangian_and_geometry(position, velocity, system: System, pairs: Pairs):
     For a caller that also evaluates the dissipation at ``position`` (:func:`dissipation_of_geometry`): the two
     then share one geometry and one density, so reverse mode transposes each once, not once per term (the
     explicit step's force and its adjoint, :mod:`vsph_jax.explicit`)."""
-    geom, rho = _geometry_and_density(position, system, pairs)
+    geom, rho = geometry_and_density(position, system, pairs)
     return kinetic_energy(velocity, system.particles) - potential_of_density(position, rho, system), (geom, rho)
 
 

@@ -140,11 +140,10 @@ import jax
 import jax.numpy as jnp
 import jax.scipy.sparse.linalg as jsl
 
-from .density import (DensityJacobian, PairGeometry, density_from_geometry, density_jacobian, pair_geometry,
-                      support_pairs)
+from .density import DensityJacobian, PairGeometry, density_jacobian, support_pairs
 from .diagnostics import step_stats
-from .lagrangian import (System, constraint_density, density, external_energy, fluid_pairs, kinetic_energy,
-                         dissipation_of_geometry, pressure_energy_of_density)
+from .lagrangian import (System, constraint_density, density, dissipation_of_geometry, external_energy, fluid_pairs,
+                         geometry_and_density, kinetic_energy, pressure_energy_of_density)
 from .neighbors import NeighborList, NeighborSearch, did_overflow, mark_slots_overflow, pairs_of
 from .particles import State
 
@@ -375,8 +374,7 @@ def pressure_system(position, system: System, pairs, dt, free_surface_threshold,
     :func:`~vsph_jax.lagrangian.constraint_density`), densities, diag(A), masks."""
     particles = system.particles
     model = system.model
-    geom = pair_geometry(position, pairs, system.space, model.kernel, model.h)
-    rho = density_from_geometry(geom, particles.mass, model.kernel, model.h, particles.density_offset)
+    geom, rho = geometry_and_density(position, system, pairs)
     fluid = particles.fluid
     jac = density_jacobian(geom, particles.mass, model.kernel, model.h, live=fluid_pairs(pairs, particles))
     n = position.shape[0]
