@@ -172,6 +172,40 @@ def test_cfl_picks_each_chunks_step_from_the_speed_before(dam):
             driver.simulate(setup, cfl=bad)
 
 
+def test_a_projection_at_a_large_cfl_runs_without_a_skin():
+    """cfl h >= skin / 2 (driver._rebuilt_every_step): the projection would rebuild its list at almost every step, so
+    it runs without a skin; its frames' densities are still those at the frame's positions (the list, built a step
+    back, is rebuilt there); a checkpoint resumes it bit for bit. Below that cfl, where the scene sets its skin, with
+    the position level or without cfl the skin stays."""
+    scene = scenes.apply_overrides(dataclasses.replace(scenes.preset("dam_break"), **SMALL), {"projection": "standard"})
+    setup = scenes.build(scene, dtype=jnp.float64, method="isph")
+    h, opts = float(setup.system.model.h), scene.projection_options
+    limit = 0.5 * setup.skin / h  # 0.3: half the projection's default skin, in h
+    assert driver._rebuilt_every_step(setup, setup.system, limit, opts)
+    assert not driver._rebuilt_every_step(setup, setup.system, 0.9 * limit, opts)
+    assert not driver._rebuilt_every_step(setup, setup.system, None, opts)
+    assert not driver._rebuilt_every_step(setup, setup.system, 1.0, opts | {"constraint": "position"})
+    own = scenes.build(dataclasses.replace(scene, skin=scenes.SKIN["isph"]), dtype=jnp.float64, method="isph")
+    assert own.skin == setup.skin and not driver._rebuilt_every_step(own, own.system, 1.0, opts)
+
+    setup = dataclasses.replace(setup, dt=SMALL["frame_interval"])
+    frames, saved = [], []
+    result = driver.simulate(setup, cfl=0.5, adaptive=True, on_frame=lambda i, f: frames.append(f),
+                             checkpoint_every=1, on_checkpoint=saved.append)
+    assert result.summary["neighbor"]["skin"] == 0 and result.summary["steps"] > 2
+    wide = neighbor_search(setup.system.space, setup.cutoff, setup.cutoff)  # every pair within reach, fresh
+    stale = []
+    for f in frames[1:]:
+        x = jnp.asarray(f["position"])
+        rho = np.asarray(density(x, setup.system, pairs_of(wide.allocate(x))))
+        np.testing.assert_allclose(f["density"], rho, rtol=1e-12)
+        stale.append(float(np.max(np.abs(np.asarray(density(x, setup.system, pairs_of(result.nbrs))) - rho))))
+    assert stale[-1] > 1e-6 * scene.rest_density  # the last step's list, at the end, misses pairs
+    resumed = driver.simulate(setup, cfl=0.5, adaptive=True, resume=saved[0])
+    assert resumed.summary["neighbor"]["skin"] == 0
+    np.testing.assert_array_equal(np.asarray(resumed.state.position), np.asarray(result.state.position))
+
+
 def test_energy_growth_is_a_fault_when_asked():
     """A driven cavity gains energy from the lid: with energy_tolerance the run stops with the reason,
     the step and the energy; without it (the default) the same run completes."""

@@ -35,6 +35,7 @@ import math
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .lagrangian import System
 from .particles import State
@@ -150,18 +151,23 @@ class FaultCheck(eqx.Module):
 
 
 def reduce_stats(stats: StepStats) -> dict:
-    """Summarise a stacked chunk of stats into plain Python numbers."""
+    """Summarise a stacked chunk of stats into plain Python numbers.
+
+    On the host, with numpy: a chunk's stats are a few numbers a step, and eager ``jnp`` reductions compile once
+    for each chunk length they meet (a run with ``cfl`` meets several: 2026-12-23, SPlisHSPlasH's dam break with
+    ``--cfl 0.75``, about 1.7 s of the run's wall time went to compiling this function's reductions)."""
+    s = jax.device_get(stats)
     return {
-        "max_speed": float(jnp.max(stats.max_speed)),
-        "max_compression": float(jnp.max(stats.max_compression)),
-        "energy_last": float(stats.energy[-1]),
-        "nonfinite": bool(jnp.any(stats.nonfinite)),
-        "escaped": bool(jnp.any(stats.escaped)),
-        "overflow": bool(jnp.any(stats.overflow)),
-        "volume_last": float(stats.volume[-1]),
-        "solver_residual_max": float(jnp.max(stats.solver_residual)),
-        "solver_failed": bool(jnp.any(stats.solver_failed)),
-        "free_surface_max": int(jnp.max(stats.free_surface)),
+        "max_speed": float(np.max(s.max_speed)),
+        "max_compression": float(np.max(s.max_compression)),
+        "energy_last": float(s.energy[-1]),
+        "nonfinite": bool(np.any(s.nonfinite)),
+        "escaped": bool(np.any(s.escaped)),
+        "overflow": bool(np.any(s.overflow)),
+        "volume_last": float(s.volume[-1]),
+        "solver_residual_max": float(np.max(s.solver_residual)),
+        "solver_failed": bool(np.any(s.solver_failed)),
+        "free_surface_max": int(np.max(s.free_surface)),
     }
 
 

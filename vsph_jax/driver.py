@@ -40,6 +40,7 @@ Contract:
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import math
 import time as _time
@@ -162,15 +163,18 @@ def chunk_function(step_fn, n_steps: int, check: FaultCheck | None = None):
     return jax.jit(chunk)
 
 
-def frame_data(state: State, nbrs, system: System, method: str, dt=0.0) -> dict:
+def frame_data(state: State, nbrs, system: System, method: str, dt=0.0, search: NeighborSearch | None = None) -> dict:
     r"""Host arrays for one output frame; density is evaluated at the frame's positions.
+
+    ``search``: the run's; a list without a skin is rebuilt at the frame's positions first (it holds the pairs
+    within the support where it was last built, a step back).
 
     ``velocity`` is the state's: for fluid particles the staggered :math:`v^{n-1/2}` of both schemes, the
     mean velocity of the last step, which belongs to its midpoint :math:`x^n - \tfrac{\Delta t}{2} v^{n-1/2}`
     rather than to :math:`x^n`; ``dt`` is that step's length (0 for the initial state, whose velocity is the
     given field at :math:`x^0`), so that a comparison with a field known in space can be made where the
     velocity lives (:func:`vsph_jax.scenes.taylor_green_errors`)."""
-    rho = _frame_density(state.position, nbrs, system)
+    rho = _frame_density(search if search is not None and search.skin == 0 else None, state.position, nbrs, system)
     p = pressure(rho, system) if method == "wcsph" else state.pressure  # projection: P at t_n
     return {
         "position": np.asarray(state.position),
@@ -183,8 +187,10 @@ def frame_data(state: State, nbrs, system: System, method: str, dt=0.0) -> dict:
     }
 
 
-@jax.jit
-def _frame_density(position, nbrs, system):
+@functools.partial(jax.jit, static_argnums=0)
+def _frame_density(rebuild: NeighborSearch | None, position, nbrs, system):
+    if rebuild is not None:
+        nbrs = rebuild.update(position, nbrs)
     return density(position, system, pairs_of(nbrs))
 
 
@@ -230,6 +236,28 @@ def _host_state(state: State) -> dict:
 # box at 10^5 particles 0.69-0.77 of its step time (10^4: 0.82-1.15, two runs). The projection's CG applies the
 # linearised operator ~13 times a step and is ~1.6x faster with the dense list (gathers).
 DEFAULT_FORMAT = {"wcsph": "dense", "isph": "dense"}
+
+
+def _rebuilt_every_step(setup: Setup, system: System, cfl: float | None, projection_options: dict) -> bool:
+    """Whether a projection run at the speed-adaptive step ``cfl`` would rebuild its list at almost every step, so
+    that it runs better without a skin (``simulate`` then replaces the setup's skin by 0).
+
+    A list with a skin is rebuilt once some particle has moved ``skin / 2``; a step at the advective limit moves the
+    fastest one ``cfl h``, so from ``cfl h >= skin / 2`` on (cfl >= 0.3 with the projection's default skin of 0.6 h,
+    ``scenes.SKIN``) every such step rebuilds, and then also selects the pairs within the support from the list
+    (``projection.step_pairs``). Without a skin the list is those pairs: one compaction a step instead of two, over
+    the candidates of cells 2 h wide instead of 2.6 h (144 against 180 at SPlisHSPlasH's dam break). Measured
+    (2026-12-23, float32, SPlisHSPlasH's dam break to t = 1 s, standard form, ``cfl`` with ``adaptive``, a fresh
+    process each, in turn; run time without / with the skin): cfl 0.75, six pairs, 0.72-0.99, median 0.88
+    (5.35-6.09 s against 6.14-7.41 s); cfl 0.5, three pairs, 0.82-0.93, median 0.885; the front within 0.02 m at
+    t = 0.3, 0.6, 0.9, 1 s. Not where the scene sets its ``skin`` (the user's choice stands), nor for the position
+    level, which needs a skin (``scenes.build`` refuses ``skin = 0`` there), nor with a caller's own list or a
+    checkpoint's (their list was built with the skin)."""
+    if cfl is None or setup.scene.skin is not None or not setup.skin > 0:
+        return False
+    if projection_options.get("constraint", "velocity") == "position":
+        return False
+    return cfl * float(system.model.h) >= 0.5 * setup.skin
 
 
 def simulate(
@@ -294,7 +322,9 @@ def simulate(
         cfl: follow the flow's speed: each chunk at the planned dt divided by the smallest integer
             that keeps (dt / m) max|v| <= cfl h (the speed of the chunk before) and the other limits
             (see the module docstring); the planned dt (``setup.dt``) is then the largest step.
-            None (default): the planned dt throughout.
+            None (default): the planned dt throughout. A projection run whose ``cfl`` would move the fastest
+            particle past half the list's skin each step runs without a skin, unless the scene sets one
+            (:func:`_rebuilt_every_step`; ``summary["neighbor"]["skin"]`` says which ran).
 
     Raises:
         ValueError: bad arguments (before any work).
@@ -343,14 +373,15 @@ def simulate(
     if method != setup.method:
         raise ValueError(f"method={method!r}: the setup was built for method={setup.method!r} (its skin, volumetric "
                          f"term and neighbour capacities differ); build it with scenes.build(..., method={method!r})")
-    search = setup.neighbor_search(neighbor_format, space=system.space)
     if method == "isph":
         from .projection import check_model
 
         check_model(system)  # before any work
-    if method == "isph":
         # the scene's wall contact and projection form unless the caller chose otherwise
         projection_options = scene.projection_options | (projection_options or {})
+        if nbrs is None and _rebuilt_every_step(setup, system, cfl, projection_options):
+            setup = dataclasses.replace(setup, skin=0.0)  # see _rebuilt_every_step
+    search = setup.neighbor_search(neighbor_format, space=system.space)
     pressure_init, step_fn = make_step(method, search, projection_options)
     plan = plan_steps(t_end, setup.dt, frame_interval, max_chunk)
     dt, chunk, chunks_per_frame, n_frames = plan
@@ -526,7 +557,9 @@ def simulate(
                 cur_s, cur_nb = new_s, new_nb
                 done += 1
             if fault is None:
-                stats = all_stats[0] if n_sub == 1 else jax.tree.map(lambda *a: jnp.concatenate(a), *all_stats)
+                # joined on the host: an eager jnp.concatenate compiles once for each count of sub-chunks
+                stats = all_stats[0] if n_sub == 1 else jax.tree.map(lambda *a: np.concatenate(a),
+                                                                      *jax.device_get(all_stats))
                 return cur_s, cur_nb, stats, level, n_sub
             if adaptive and level < max_halvings:
                 level += 1
@@ -536,13 +569,13 @@ def simulate(
                 continue
             if adaptive:
                 fault["reason"] += f" (after {max_halvings} halvings of dt)"
-            frame = frame_data(s, nb, system, method, counters["dt_last"])
+            frame = frame_data(s, nb, system, method, counters["dt_last"], search)
             raise SimulationError(fault["reason"], fault["step"], fault["time"], particle=fault["particle"],
                                   value=fault["value"], last_good_state=s, last_good_frame=frame,
                                   checkpoint=make_checkpoint(s, nb), summary=summary("failed", nb))
 
     if on_frame is not None and resume is None:
-        on_frame(0, frame_data(state, nbrs, system, method))
+        on_frame(0, frame_data(state, nbrs, system, method, search=search))
     bar = None
     if progress:
         from tqdm import tqdm
@@ -579,7 +612,7 @@ def simulate(
             if (k + 1) % chunks_per_frame == 0:
                 counters["frame"] += 1
                 if on_frame is not None:
-                    on_frame(counters["frame"], frame_data(state, nbrs, system, method, counters["dt_last"]))
+                    on_frame(counters["frame"], frame_data(state, nbrs, system, method, counters["dt_last"], search))
             if checkpoint_every is not None and on_checkpoint is not None and (k + 1) % checkpoint_every == 0 \
                     and k + 1 < total_chunks:
                 counters["checkpoints"] += 1
