@@ -172,10 +172,52 @@ def test_cfl_picks_each_chunks_step_from_the_speed_before(dam):
             driver.simulate(setup, cfl=bad)
 
 
+def test_a_chunk_checks_the_density_of_its_final_state(dam):
+    """A step's stats carry the compression of the state it starts from; a checked chunk of the driver folds in
+    its final state's (``chunk_function(..., search)``, ``diagnostics.close_chunk``), so a chunk whose last step
+    compresses the fluid beyond the tolerance fails itself, where halving its dt can help, and not the chunk after
+    it, which starts compressed. The list it returns holds the final state's pairs."""
+    setup, system = dam, dam.system  # the explicit scheme from rest: the column's compression moves step by step
+    search = setup.neighbor_search()
+    step = driver.make_step("wcsph", search)[1]
+    dt = jnp.asarray(setup.dt)
+    lower, upper, top = (jnp.asarray(b) for b in setup.wall_bounds())
+
+    def check(tol):
+        return FaultCheck(density_tolerance=jnp.asarray(tol), wall_lower=lower, wall_upper=upper, wall_top=top)
+
+    def compression(state):
+        rho = density(state.position, system, pairs_of(search.allocate(state.position)))
+        return float(jnp.max(jnp.where(system.particles.fluid, rho / scene_rho - 1.0, -jnp.inf)))
+
+    scene_rho = float(system.model.rest_density)
+    plain, closed = driver.chunk_function(step, 1), driver.chunk_function(step, 1, search=search)
+    state, nbrs, rises = setup.state, search.allocate(setup.state.position), []
+    for _ in range(40):  # a step that raises the compression
+        new, new_nbrs, (stats, _) = plain(state, nbrs, system, dt, check(np.inf))
+        rises.append((compression(new) - float(stats.max_compression[0]), state, nbrs))
+        state, nbrs = new, new_nbrs
+    rise, state, nbrs = max(rises, key=lambda r: r[0])
+    assert rise > 0
+    _, _, (stats, faults) = plain(state, nbrs, system, dt, check(np.inf))
+    c_start = float(stats.max_compression[0])
+    tol = c_start + 0.5 * rise
+    _, _, (stats, faults) = plain(state, nbrs, system, dt, check(tol))
+    assert not np.any(np.asarray(faults.code))  # without the final state: no fault in the chunk that made it
+    end, end_nbrs, (stats, faults) = closed(state, nbrs, system, dt, check(tol))
+    c_end = compression(end)
+    assert int(faults.code[0]) == FAULTS.index("density error beyond its tolerance") + 1
+    assert float(faults.value[0]) == pytest.approx(c_end, rel=1e-9) and float(stats.max_compression[0]) == float(faults.value[0])
+    rho = density(end.position, system, pairs_of(end_nbrs))
+    np.testing.assert_allclose(rho, density(end.position, system, pairs_of(search.allocate(end.position))), rtol=1e-12)
+    _, _, (stats, faults) = closed(state, nbrs, system, dt, check(c_end + 0.1 * rise))
+    assert not np.any(np.asarray(faults.code)) and float(stats.max_compression[0]) == pytest.approx(c_end, rel=1e-9)
+
+
 def test_a_projection_at_a_large_cfl_runs_without_a_skin():
     """cfl h >= skin / 2 (driver._rebuilt_every_step): the projection would rebuild its list at almost every step, so
-    it runs without a skin; its frames' densities are still those at the frame's positions (the list, built a step
-    back, is rebuilt there); a checkpoint resumes it bit for bit. Below that cfl, where the scene sets its skin, with
+    it runs without a skin; its frames' densities are still those at the frame's positions (each chunk ends with the
+    list rebuilt at its final state: ``chunk_function``); a checkpoint resumes it bit for bit. Below that cfl, where the scene sets its skin, with
     the position level or without cfl the skin stays."""
     scene = scenes.apply_overrides(dataclasses.replace(scenes.preset("dam_break"), **SMALL), {"projection": "standard"})
     setup = scenes.build(scene, dtype=jnp.float64, method="isph")
@@ -194,13 +236,13 @@ def test_a_projection_at_a_large_cfl_runs_without_a_skin():
                              checkpoint_every=1, on_checkpoint=saved.append)
     assert result.summary["neighbor"]["skin"] == 0 and result.summary["steps"] > 2
     wide = neighbor_search(setup.system.space, setup.cutoff, setup.cutoff)  # every pair within reach, fresh
-    stale = []
     for f in frames[1:]:
         x = jnp.asarray(f["position"])
         rho = np.asarray(density(x, setup.system, pairs_of(wide.allocate(x))))
         np.testing.assert_allclose(f["density"], rho, rtol=1e-12)
-        stale.append(float(np.max(np.abs(np.asarray(density(x, setup.system, pairs_of(result.nbrs))) - rho))))
-    assert stale[-1] > 1e-6 * scene.rest_density  # the last step's list, at the end, misses pairs
+    x = result.state.position
+    np.testing.assert_allclose(density(x, setup.system, pairs_of(result.nbrs)),  # the run's list: the final state's
+                               density(x, setup.system, pairs_of(wide.allocate(x))), rtol=1e-12)
     resumed = driver.simulate(setup, cfl=0.5, adaptive=True, resume=saved[0])
     assert resumed.summary["neighbor"]["skin"] == 0
     np.testing.assert_array_equal(np.asarray(resumed.state.position), np.asarray(result.state.position))

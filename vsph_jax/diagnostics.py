@@ -41,7 +41,7 @@ from .lagrangian import System
 from .particles import State
 
 __all__ = ["StepStats", "step_stats", "time_step_limits", "reduce_stats", "FaultCheck", "Fault", "FAULTS",
-           "DENSITY_TOLERANCE"]
+           "DENSITY_TOLERANCE", "close_chunk"]
 
 #: fault codes (index + 1) and their reasons, in the order of precedence
 FAULTS = ("non-finite position or velocity", "particle left the domain", "fluid particle crossed a wall",
@@ -148,6 +148,33 @@ class FaultCheck(eqx.Module):
         value = jnp.select([code == 4, code == 5], [stats.solver_residual.astype(nan.dtype), stats.max_compression],
                            nan)
         return Fault(code=code, particle=particle, value=value)
+
+
+def close_chunk(stats: StepStats, faults: Fault, rho, system: System, check: FaultCheck, overflow) -> tuple:
+    """A chunk's stacked stats and faults with the density of its final state folded into its last step.
+
+    A step's ``max_compression`` is that of the state it starts from (``rho`` at x_n: what the step computes
+    anyway), so the compression that a chunk's last step causes would first show in the next chunk's first
+    step, whose state is already compressed: redoing that chunk at a smaller dt (``simulate(adaptive=True)``)
+    cannot undo it (2026-12-23, SPlisHSPlasH's dam break with ``cfl = 0.75``: four halvings of the chunk
+    after the far-wall impact, each with the same 14.9 % at its first step, then the run failed). ``rho``: the
+    density at the chunk's final state, with the list updated there (whose ``overflow`` it also folds in).
+    The last step's own fault, if any, comes first."""
+    fluid = system.particles.fluid
+    compression = jnp.where(fluid, rho / system.model.rest_density - 1.0, -jnp.inf)
+    c_end, p_end = jnp.max(compression), jnp.argmax(compression).astype(jnp.int32)
+    worse = c_end > stats.max_compression[-1]
+    stats = eqx.tree_at(
+        lambda s: (s.max_compression, s.compressed_particle, s.overflow), stats,
+        (stats.max_compression.at[-1].max(c_end),
+         stats.compressed_particle.at[-1].set(jnp.where(worse, p_end, stats.compressed_particle[-1])),
+         stats.overflow.at[-1].set(stats.overflow[-1] | overflow)))
+    dense = (faults.code[-1] == 0) & (c_end > check.density_tolerance.astype(c_end.dtype))
+    code = jnp.asarray(FAULTS.index("density error beyond its tolerance") + 1, faults.code.dtype)
+    faults = Fault(code=faults.code.at[-1].set(jnp.where(dense, code, faults.code[-1])),
+                   particle=faults.particle.at[-1].set(jnp.where(dense, p_end, faults.particle[-1])),
+                   value=faults.value.at[-1].set(jnp.where(dense, c_end.astype(faults.value.dtype), faults.value[-1])))
+    return stats, faults
 
 
 def reduce_stats(stats: StepStats) -> dict:

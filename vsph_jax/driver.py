@@ -14,7 +14,9 @@ Contract:
     * Faults (:data:`~vsph_jax.diagnostics.FAULTS`: non-finite values, a particle outside
       the domain, a fluid particle across a wall, the pressure solve not converging, the
       density error beyond ``density_tolerance``) raise :class:`SimulationError` with the
-      step, time, particle and value; the state at the start of the failing chunk (the last
+      step, time, particle and value. A step's density error is that of the state it starts from; each chunk
+      ends by measuring its final state's (:func:`chunk_function`), so every state a chunk makes is checked
+      within it. The state at the start of the failing chunk (the last
       good state), its frame, a checkpoint of it and the summary so far are attached (the
       CLI writes them before it exits).
     * With ``adaptive=True`` (meant for the projection, whose dt is not bound by the sound
@@ -40,7 +42,6 @@ Contract:
 from __future__ import annotations
 
 import dataclasses
-import functools
 import logging
 import math
 import time as _time
@@ -52,10 +53,10 @@ import numpy as np
 
 from . import __version__
 from .checkpoint import Checkpoint, CheckpointError
-from .diagnostics import DENSITY_TOLERANCE, FAULTS, FaultCheck, reduce_stats
+from .diagnostics import DENSITY_TOLERANCE, FAULTS, FaultCheck, close_chunk, reduce_stats
 from .explicit import central_difference
 from .lagrangian import System, density, pressure
-from .neighbors import FORMATS, NeighborSearch, format_of, overflow_reason, pairs_of, restore, snapshot
+from .neighbors import FORMATS, NeighborSearch, did_overflow, format_of, overflow_reason, pairs_of, restore, snapshot
 from .particles import State
 from .scenes import METHODS, Setup, scene_to_dict
 
@@ -144,11 +145,16 @@ def reverse_mode_step(method: str, search: NeighborSearch, projection_options: d
     return (*make_step(method, search, projection_options), rollout.Checkpointed.sqrt(save_solves=True))
 
 
-def chunk_function(step_fn, n_steps: int, check: FaultCheck | None = None):
+def chunk_function(step_fn, n_steps: int, check: FaultCheck | None = None, search: NeighborSearch | None = None):
     """A jitted ``chunk(state, nbrs, system, dt[, check])`` running ``n_steps`` steps by
     ``lax.scan``; returns the state, the list and the stacked stats (and, given a
     :class:`FaultCheck`, the stacked :class:`~vsph_jax.diagnostics.Fault` of every step).
-    The check is an argument, so changing its tolerance does not recompile."""
+    The check is an argument, so changing its tolerance does not recompile.
+
+    With ``search`` (the run's) a checked chunk ends by updating the list at its final state and measuring the
+    density there (:func:`~vsph_jax.diagnostics.close_chunk`): every state the chunk makes is checked within it,
+    and the list it returns holds the pairs of its final state (a frame's densities; a list without a skin is
+    then not rebuilt again by the next step: :meth:`~vsph_jax.neighbors.NeighborSearch.update`)."""
 
     def chunk(state, nbrs, system, dt, check=None):
         def body(carry, _):
@@ -158,23 +164,25 @@ def chunk_function(step_fn, n_steps: int, check: FaultCheck | None = None):
             return (s, nb), out
 
         (state, nbrs), out = jax.lax.scan(body, (state, nbrs), None, length=n_steps)
+        if check is not None and search is not None:
+            nbrs = search.update(state.position, nbrs)
+            rho = density(state.position, system, pairs_of(nbrs))
+            out = close_chunk(*out, rho, system, check, did_overflow(nbrs))
         return state, nbrs, out
 
     return jax.jit(chunk)
 
 
-def frame_data(state: State, nbrs, system: System, method: str, dt=0.0, search: NeighborSearch | None = None) -> dict:
-    r"""Host arrays for one output frame; density is evaluated at the frame's positions.
-
-    ``search``: the run's; a list without a skin is rebuilt at the frame's positions first (it holds the pairs
-    within the support where it was last built, a step back).
+def frame_data(state: State, nbrs, system: System, method: str, dt=0.0) -> dict:
+    r"""Host arrays for one output frame; density is evaluated at the frame's positions, with ``nbrs`` (which must
+    hold their pairs: the driver's chunks return a list updated at their final state, ``chunk_function``).
 
     ``velocity`` is the state's: for fluid particles the staggered :math:`v^{n-1/2}` of both schemes, the
     mean velocity of the last step, which belongs to its midpoint :math:`x^n - \tfrac{\Delta t}{2} v^{n-1/2}`
     rather than to :math:`x^n`; ``dt`` is that step's length (0 for the initial state, whose velocity is the
     given field at :math:`x^0`), so that a comparison with a field known in space can be made where the
     velocity lives (:func:`vsph_jax.scenes.taylor_green_errors`)."""
-    rho = _frame_density(search if search is not None and search.skin == 0 else None, state.position, nbrs, system)
+    rho = _frame_density(state.position, nbrs, system)
     p = pressure(rho, system) if method == "wcsph" else state.pressure  # projection: P at t_n
     return {
         "position": np.asarray(state.position),
@@ -187,10 +195,8 @@ def frame_data(state: State, nbrs, system: System, method: str, dt=0.0, search: 
     }
 
 
-@functools.partial(jax.jit, static_argnums=0)
-def _frame_density(rebuild: NeighborSearch | None, position, nbrs, system):
-    if rebuild is not None:
-        nbrs = rebuild.update(position, nbrs)
+@jax.jit
+def _frame_density(position, nbrs, system):
     return density(position, system, pairs_of(nbrs))
 
 
@@ -248,11 +254,15 @@ def _rebuilt_every_step(setup: Setup, system: System, cfl: float | None, project
     (``projection.step_pairs``). Without a skin the list is those pairs: one compaction a step instead of two, over
     the candidates of cells 2 h wide instead of 2.6 h (144 against 180 at SPlisHSPlasH's dam break). Measured
     (2026-12-23, float32, SPlisHSPlasH's dam break to t = 1 s, standard form, ``cfl`` with ``adaptive``, a fresh
-    process each, in turn; run time without / with the skin): cfl 0.75, six pairs, 0.72-0.99, median 0.88
-    (5.35-6.09 s against 6.14-7.41 s); cfl 0.5, three pairs, 0.82-0.93, median 0.885; the front within 0.02 m at
-    t = 0.3, 0.6, 0.9, 1 s. Not where the scene sets its ``skin`` (the user's choice stands), nor for the position
-    level, which needs a skin (``scenes.build`` refuses ``skin = 0`` there), nor with a caller's own list or a
-    checkpoint's (their list was built with the skin)."""
+    process each, in turn; run time without / with the skin): through this rule, cfl 0.7 / 0.75 / 0.8, one pair
+    each, 0.81 / 0.92 / 0.84 (6.60 / 6.29 / 5.52 s against 8.12 / 6.87 / 6.58 s); with the scene's ``skin = 0``
+    (a smaller margin of the box, so other round-off), cfl 0.75, six pairs, 0.72-0.99, median 0.88, cfl 0.5,
+    three pairs, median 0.885. The fronts within 0.02 m at t = 0.3, 0.6, 0.9, 1 s. (Through this rule the cfl 0.75
+    and 0.8 runs first failed at the far-wall impact, t = 0.88 s: the chunk's last step compressed a particle by
+    13-15 % and the check saw it only in the next chunk, where halving could not help; fixed by the chunk's
+    check of its final state, ``chunk_function``.) Not where the scene sets its ``skin`` (the user's choice
+    stands), nor for the position level, which needs a skin (``scenes.build`` refuses ``skin = 0`` there), nor
+    with a caller's own list."""
     if cfl is None or setup.scene.skin is not None or not setup.skin > 0:
         return False
     if projection_options.get("constraint", "velocity") == "position":
@@ -387,7 +397,7 @@ def simulate(
     dt, chunk, chunks_per_frame, n_frames = plan
     if resume is not None and list(plan) != resume.progress["plan"]:
         raise CheckpointError(f"checkpoint's chunk plan {resume.progress['plan']} differs from this run's {list(plan)}")
-    chunk_fn = chunk_function(step_fn, chunk)
+    chunk_fn = chunk_function(step_fn, chunk, search=search)
     dtype = state.position.dtype
     lower, upper, top = setup.wall_bounds()
     check = FaultCheck(density_tolerance=jnp.asarray(tolerance, dtype), wall_lower=jnp.asarray(lower, dtype),
@@ -569,13 +579,13 @@ def simulate(
                 continue
             if adaptive:
                 fault["reason"] += f" (after {max_halvings} halvings of dt)"
-            frame = frame_data(s, nb, system, method, counters["dt_last"], search)
+            frame = frame_data(s, nb, system, method, counters["dt_last"])
             raise SimulationError(fault["reason"], fault["step"], fault["time"], particle=fault["particle"],
                                   value=fault["value"], last_good_state=s, last_good_frame=frame,
                                   checkpoint=make_checkpoint(s, nb), summary=summary("failed", nb))
 
     if on_frame is not None and resume is None:
-        on_frame(0, frame_data(state, nbrs, system, method, search=search))
+        on_frame(0, frame_data(state, nbrs, system, method))
     bar = None
     if progress:
         from tqdm import tqdm
@@ -612,7 +622,7 @@ def simulate(
             if (k + 1) % chunks_per_frame == 0:
                 counters["frame"] += 1
                 if on_frame is not None:
-                    on_frame(counters["frame"], frame_data(state, nbrs, system, method, counters["dt_last"], search))
+                    on_frame(counters["frame"], frame_data(state, nbrs, system, method, counters["dt_last"]))
             if checkpoint_every is not None and on_checkpoint is not None and (k + 1) % checkpoint_every == 0 \
                     and k + 1 < total_chunks:
                 counters["checkpoints"] += 1

@@ -534,8 +534,9 @@ class NeighborSearch(eqx.Module):
         """
         internal = self.space.internal(position)
         if self.format == "dense" and nbrs.cell_list_fn is not None:
-            if self.skin == 0:
-                return self._rebuild_dense(internal, nbrs)
+            if self.skin == 0:  # rebuilt wherever the particles moved at all (a driver's chunk ends with an update)
+                moved = jnp.any(internal != nbrs.reference_position)
+                return jax.lax.cond(moved, lambda nb: self._rebuild_dense(internal, nb), lambda nb: nb, nbrs)
             moved = self.space.displacement_fn(internal, nbrs.reference_position)
             far = jnp.any(dot(moved, moved) > (0.5 * self.skin) ** 2)
             return jax.lax.cond(far, lambda nb: self._rebuild_dense(internal, nb), lambda nb: nb, nbrs)

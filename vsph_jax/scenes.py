@@ -95,7 +95,7 @@ CAPACITY_FIELDS = ("neighbor_capacity", "cell_capacity")
 # presets keep the skin. 307 and 313 steps: another list's round-off moves the adaptive halvings. Far below that
 # step a list with a skin is rebuilt only every few steps (not measured at skin 0 there). Since 2026-12-23 the driver
 # runs a projection whose speed-adaptive step (simulate's cfl) would rebuild at every step without a skin, unless the
-# scene sets one (driver._rebuilt_every_step: there six pairs at cfl 0.75 gave a median of 0.88, three at 0.5 0.885).
+# scene sets one (driver._rebuilt_every_step, measured there: 0.81-0.92 of the run time at cfl 0.7-0.8).
 SKIN = {"wcsph": 0.3, "isph": 0.6}
 # the explicit scheme's slots strained, the projection's at the default (the Taylor-Green vortex, the cavities)
 _SLOTS_STRAINED_EXPLICIT = {"wcsph": CAPACITY_STRAINED, "isph": CAPACITY_DEFAULT}
