@@ -207,7 +207,8 @@ def test_a_chunk_checks_the_density_of_its_final_state(dam):
     end, end_nbrs, (stats, faults) = closed(state, nbrs, system, dt, check(tol))
     c_end = compression(end)
     assert int(faults.code[0]) == FAULTS.index("density error beyond its tolerance") + 1
-    assert float(faults.value[0]) == pytest.approx(c_end, rel=1e-9) and float(stats.max_compression[0]) == float(faults.value[0])
+    assert float(faults.value[0]) == pytest.approx(c_end, rel=1e-9)
+    assert float(stats.max_compression[0]) == float(faults.value[0])
     rho = density(end.position, system, pairs_of(end_nbrs))
     np.testing.assert_allclose(rho, density(end.position, system, pairs_of(search.allocate(end.position))), rtol=1e-12)
     _, _, (stats, faults) = closed(state, nbrs, system, dt, check(c_end + 0.1 * rise))
@@ -217,20 +218,30 @@ def test_a_chunk_checks_the_density_of_its_final_state(dam):
 def test_a_projection_at_a_large_cfl_runs_without_a_skin():
     """cfl h >= skin / 2 (driver._rebuilt_every_step): the projection would rebuild its list at almost every step, so
     it runs without a skin; its frames' densities are still those at the frame's positions (each chunk ends with the
-    list rebuilt at its final state: ``chunk_function``); a checkpoint resumes it bit for bit. Below that cfl, where the scene sets its skin, with
-    the position level or without cfl the skin stays."""
+    list rebuilt at its final state: ``chunk_function``); a checkpoint resumes it bit for bit. Below that cfl, where
+    the scene sets its skin, with the position level, without cfl or where the speed-free limits keep a step short
+    (Poiseuille) the skin stays."""
     scene = scenes.apply_overrides(dataclasses.replace(scenes.preset("dam_break"), **SMALL), {"projection": "standard"})
-    setup = scenes.build(scene, dtype=jnp.float64, method="isph")
-    h, opts = float(setup.system.model.h), scene.projection_options
+    built = scenes.build(scene, dtype=jnp.float64, method="isph")
+    h, opts = float(built.system.model.h), scene.projection_options
+    # at its own planned dt (the advective limit at the scene's cfl, 0.25 h a step at the reference speed) a cfl run
+    # can take no larger step than the skinned list's rebuilds allow for; with the frame interval as the ceiling (as
+    # `vsph run --cfl` plans) it can
+    assert not driver._rebuilt_every_step(built, built.system, 1.0, opts)
+    setup = dataclasses.replace(built, dt=SMALL["frame_interval"])
     limit = 0.5 * setup.skin / h  # 0.3: half the projection's default skin, in h
     assert driver._rebuilt_every_step(setup, setup.system, limit, opts)
     assert not driver._rebuilt_every_step(setup, setup.system, 0.9 * limit, opts)
     assert not driver._rebuilt_every_step(setup, setup.system, None, opts)
     assert not driver._rebuilt_every_step(setup, setup.system, 1.0, opts | {"constraint": "position"})
     own = scenes.build(dataclasses.replace(scene, skin=scenes.SKIN["isph"]), dtype=jnp.float64, method="isph")
+    own = dataclasses.replace(own, dt=setup.dt)
     assert own.skin == setup.skin and not driver._rebuilt_every_step(own, own.system, 1.0, opts)
+    pois = scenes.preset("poiseuille")
+    slow = scenes.build(pois, dtype=jnp.float64, method="isph")  # its viscous limit: 2e-4 h a step
+    slow = dataclasses.replace(slow, dt=pois.frame_interval)
+    assert not driver._rebuilt_every_step(slow, slow.system, 1.0, pois.projection_options)
 
-    setup = dataclasses.replace(setup, dt=SMALL["frame_interval"])
     frames, saved = [], []
     result = driver.simulate(setup, cfl=0.5, adaptive=True, on_frame=lambda i, f: frames.append(f),
                              checkpoint_every=1, on_checkpoint=saved.append)

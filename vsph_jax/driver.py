@@ -249,8 +249,11 @@ def _rebuilt_every_step(setup: Setup, system: System, cfl: float | None, project
     that it runs better without a skin (``simulate`` then replaces the setup's skin by 0).
 
     A list with a skin is rebuilt once some particle has moved ``skin / 2``; a step at the advective limit moves the
-    fastest one ``cfl h``, so from ``cfl h >= skin / 2`` on (cfl >= 0.3 with the projection's default skin of 0.6 h,
-    ``scenes.SKIN``) every such step rebuilds, and then also selects the pairs within the support from the list
+    fastest one ``cfl h`` (at most: the speed-free limits and the planned dt bound a step too, which at the scene's
+    reference speed moves ``U dt``), so from ``min(cfl h, U dt) >= skin / 2`` on (cfl >= 0.3 with the projection's
+    default skin of 0.6 h, ``scenes.SKIN``, where U dt is larger: 3.1 h at SPlisHSPlasH's dam break, 0.46 h in the
+    Taylor-Green record's viscous step, 0.33 h in the Re = 100 cavity; 2e-4 h in Poiseuille's start-up, which keeps its
+    skin) every such step rebuilds, and then also selects the pairs within the support from the list
     (``projection.step_pairs``). Without a skin the list is those pairs: one compaction a step instead of two, over
     the candidates of cells 2 h wide instead of 2.6 h (144 against 180 at SPlisHSPlasH's dam break). Measured
     (2026-12-23, float32, SPlisHSPlasH's dam break to t = 1 s, standard form, ``cfl`` with ``adaptive``, a fresh
@@ -267,7 +270,16 @@ def _rebuilt_every_step(setup: Setup, system: System, cfl: float | None, project
         return False
     if projection_options.get("constraint", "velocity") == "position":
         return False
-    return cfl * float(system.model.h) >= 0.5 * setup.skin
+    # a step's reach: cfl h at the advective limit, less where the limits that do not depend on the speed (viscous,
+    # body force; and the planned dt, the ceiling) keep the step short for the scene's reference speed: a slow, viscous
+    # flow (Poiseuille: 2e-4 h a step) would rebuild a list without a skin at every step for nothing
+    speed_free = [v for k, v in setup.dt_limits.items() if v is not None and k not in ("advective", "acoustic")]
+    step = min([setup.dt] + speed_free)
+    speed = float(setup.scene.reference_speed)
+    reach = cfl * float(system.model.h)
+    if speed > 0:
+        reach = min(reach, speed * step)
+    return reach >= 0.5 * setup.skin
 
 
 def simulate(
