@@ -176,43 +176,68 @@ def test_a_chunk_checks_the_density_of_its_final_state(dam):
     """A step's stats carry the compression of the state it starts from; a checked chunk of the driver folds in
     its final state's (``chunk_function(..., search)``, ``diagnostics.close_chunk``), so a chunk whose last step
     compresses the fluid beyond the tolerance fails itself, where halving its dt can help, and not the chunk after
-    it, which starts compressed. The list it returns holds the final state's pairs."""
+    it, which starts compressed. An earlier step's own fault comes first. The list it returns holds the final
+    state's pairs."""
     setup, system = dam, dam.system  # the explicit scheme from rest: the column's compression moves step by step
     search = setup.neighbor_search()
     step = driver.make_step("wcsph", search)[1]
     dt = jnp.asarray(setup.dt)
     lower, upper, top = (jnp.asarray(b) for b in setup.wall_bounds())
+    rho0 = float(system.model.rest_density)
+    density_code = FAULTS.index("density error beyond its tolerance") + 1
 
     def check(tol):
         return FaultCheck(density_tolerance=jnp.asarray(tol), wall_lower=lower, wall_upper=upper, wall_top=top)
 
     def compression(state):
         rho = density(state.position, system, pairs_of(search.allocate(state.position)))
-        return float(jnp.max(jnp.where(system.particles.fluid, rho / scene_rho - 1.0, -jnp.inf)))
+        return float(jnp.max(jnp.where(system.particles.fluid, rho / rho0 - 1.0, -jnp.inf)))
 
-    scene_rho = float(system.model.rest_density)
-    plain, closed = driver.chunk_function(step, 1), driver.chunk_function(step, 1, search=search)
-    state, nbrs, rises = setup.state, search.allocate(setup.state.position), []
-    for _ in range(40):  # a step that raises the compression
-        new, new_nbrs, (stats, _) = plain(state, nbrs, system, dt, check(np.inf))
-        rises.append((compression(new) - float(stats.max_compression[0]), state, nbrs))
-        state, nbrs = new, new_nbrs
-    rise, state, nbrs = max(rises, key=lambda r: r[0])
-    assert rise > 0
-    _, _, (stats, faults) = plain(state, nbrs, system, dt, check(np.inf))
-    c_start = float(stats.max_compression[0])
-    tol = c_start + 0.5 * rise
-    _, _, (stats, faults) = plain(state, nbrs, system, dt, check(tol))
+    one = driver.chunk_function(step, 1)
+    states, nbrs = [setup.state], [search.allocate(setup.state.position)]
+    for _ in range(40):
+        new, new_nbrs, _ = one(states[-1], nbrs[-1], system, dt, check(np.inf))
+        states.append(new)
+        nbrs.append(new_nbrs)
+    c = [compression(s) for s in states]
+    # a window of three steps whose last one raises the compression above the three states it started from
+    k, margin = max(((k, c[k + 3] - max(c[k:k + 3])) for k in range(len(c) - 3)), key=lambda km: km[1])
+    assert margin > 0
+    tol = max(c[k:k + 3]) + 0.5 * margin
+    plain = driver.chunk_function(step, 3)
+    closed = driver.chunk_function(step, 3, search=search)
+    _, _, (stats, faults) = plain(states[k], nbrs[k], system, dt, check(tol))
+    np.testing.assert_allclose(np.asarray(stats.max_compression), c[k:k + 3], rtol=1e-9)  # the states they start from
     assert not np.any(np.asarray(faults.code))  # without the final state: no fault in the chunk that made it
-    end, end_nbrs, (stats, faults) = closed(state, nbrs, system, dt, check(tol))
-    c_end = compression(end)
-    assert int(faults.code[0]) == FAULTS.index("density error beyond its tolerance") + 1
-    assert float(faults.value[0]) == pytest.approx(c_end, rel=1e-9)
-    assert float(stats.max_compression[0]) == float(faults.value[0])
+    end, end_nbrs, (stats, faults) = closed(states[k], nbrs[k], system, dt, check(tol))
+    assert np.asarray(faults.code).tolist() == [0, 0, density_code]
+    assert float(faults.value[-1]) == pytest.approx(c[k + 3], rel=1e-9)
+    assert float(stats.max_compression[-1]) == float(faults.value[-1])
     rho = density(end.position, system, pairs_of(end_nbrs))
     np.testing.assert_allclose(rho, density(end.position, system, pairs_of(search.allocate(end.position))), rtol=1e-12)
-    _, _, (stats, faults) = closed(state, nbrs, system, dt, check(c_end + 0.1 * rise))
-    assert not np.any(np.asarray(faults.code)) and float(stats.max_compression[0]) == pytest.approx(c_end, rel=1e-9)
+    _, _, (stats, faults) = closed(states[k], nbrs[k], system, dt, check(c[k + 3] + 0.1 * margin))
+    assert not np.any(np.asarray(faults.code)) and float(stats.max_compression[-1]) == pytest.approx(c[k + 3], rel=1e-9)
+    low = 0.5 * min(c[k:k + 4]) if min(c[k:k + 4]) > 0 else min(c[k:k + 4]) - 1e-3  # below every state's
+    _, _, (stats, faults) = closed(states[k], nbrs[k], system, dt, check(low))
+    assert int(faults.code[0]) == density_code and float(faults.value[0]) == pytest.approx(c[k], rel=1e-9)
+    assert float(faults.value[-1]) == pytest.approx(max(c[k + 2], c[k + 3]), rel=1e-9)  # the larger of its two
+
+
+def test_a_list_without_a_skin_is_not_rebuilt_where_nothing_moved():
+    """NeighborSearch.update of a list without a skin rebuilds wherever a particle moved at all, and only there (a
+    driver's chunk ends with an update, which the next step's would otherwise repeat), for the dense list with its
+    cell list and for jax-md's own (sparse) list."""
+    scene = dataclasses.replace(scenes.preset("dam_break"), **SMALL, skin=0.0)
+    setup = scenes.build(scene, dtype=jnp.float64, method="isph")
+    x = setup.state.position
+    for fmt in ("dense", "sparse"):
+        search = setup.neighbor_search(format=fmt)
+        fresh = search.allocate(x)
+        emptied = dataclasses.replace(fresh, idx=jnp.full_like(fresh.idx, fresh.idx.shape[-1]))
+        assert np.array_equal(np.asarray(search.update(x, emptied).idx), np.asarray(emptied.idx))  # kept
+        moved = x.at[0, 0].add(1e-9)
+        np.testing.assert_array_equal(np.asarray(search.update(moved, emptied).idx),
+                                      np.asarray(search.allocate(moved).idx))  # rebuilt
 
 
 def test_a_projection_at_a_large_cfl_runs_without_a_skin():
@@ -227,20 +252,19 @@ def test_a_projection_at_a_large_cfl_runs_without_a_skin():
     # at its own planned dt (the advective limit at the scene's cfl, 0.25 h a step at the reference speed) a cfl run
     # can take no larger step than the skinned list's rebuilds allow for; with the frame interval as the ceiling (as
     # `vsph run --cfl` plans) it can
-    assert not driver._rebuilt_every_step(built, built.system, 1.0, opts)
+    assert not driver._rebuilt_every_step(built, built.system, 1.0, opts, built.dt)
     setup = dataclasses.replace(built, dt=SMALL["frame_interval"])
     limit = 0.5 * setup.skin / h  # 0.3: half the projection's default skin, in h
-    assert driver._rebuilt_every_step(setup, setup.system, limit, opts)
-    assert not driver._rebuilt_every_step(setup, setup.system, 0.9 * limit, opts)
-    assert not driver._rebuilt_every_step(setup, setup.system, None, opts)
-    assert not driver._rebuilt_every_step(setup, setup.system, 1.0, opts | {"constraint": "position"})
+    assert driver._rebuilt_every_step(setup, setup.system, limit * (1 + 1e-9), opts, setup.dt)
+    assert not driver._rebuilt_every_step(setup, setup.system, 0.9 * limit, opts, setup.dt)
+    assert not driver._rebuilt_every_step(setup, setup.system, None, opts, setup.dt)
+    assert not driver._rebuilt_every_step(setup, setup.system, 1.0, opts | {"constraint": "position"}, setup.dt)
     own = scenes.build(dataclasses.replace(scene, skin=scenes.SKIN["isph"]), dtype=jnp.float64, method="isph")
     own = dataclasses.replace(own, dt=setup.dt)
-    assert own.skin == setup.skin and not driver._rebuilt_every_step(own, own.system, 1.0, opts)
+    assert own.skin == setup.skin and not driver._rebuilt_every_step(own, own.system, 1.0, opts, own.dt)
     pois = scenes.preset("poiseuille")
     slow = scenes.build(pois, dtype=jnp.float64, method="isph")  # its viscous limit: 2e-4 h a step
-    slow = dataclasses.replace(slow, dt=pois.frame_interval)
-    assert not driver._rebuilt_every_step(slow, slow.system, 1.0, pois.projection_options)
+    assert not driver._rebuilt_every_step(slow, slow.system, 1.0, pois.projection_options, pois.frame_interval)
 
     frames, saved = [], []
     result = driver.simulate(setup, cfl=0.5, adaptive=True, on_frame=lambda i, f: frames.append(f),
@@ -254,6 +278,7 @@ def test_a_projection_at_a_large_cfl_runs_without_a_skin():
     x = result.state.position
     np.testing.assert_allclose(density(x, setup.system, pairs_of(result.nbrs)),  # the run's list: the final state's
                                density(x, setup.system, pairs_of(wide.allocate(x))), rtol=1e-12)
+    assert saved[0].config["neighbor_skin"] == 0.0  # a resume must decide alike (CheckpointError otherwise)
     resumed = driver.simulate(setup, cfl=0.5, adaptive=True, resume=saved[0])
     assert resumed.summary["neighbor"]["skin"] == 0
     np.testing.assert_array_equal(np.asarray(resumed.state.position), np.asarray(result.state.position))

@@ -159,7 +159,9 @@ def close_chunk(stats: StepStats, faults: Fault, rho, system: System, check: Fau
     cannot undo it (2026-12-23, SPlisHSPlasH's dam break with ``cfl = 0.75``: four halvings of the chunk
     after the far-wall impact, each with the same 14.9 % at its first step, then the run failed). ``rho``: the
     density at the chunk's final state, with the list updated there (whose ``overflow`` it also folds in).
-    The last step's own fault, if any, comes first."""
+    The last step's own fault, if any, comes first (a density fault of its own takes the larger value). A step's
+    density fault is reported with that step's number and time but measures the state before it; the one folded
+    in here measures the state the last step made."""
     fluid = system.particles.fluid
     compression = jnp.where(fluid, rho / system.model.rest_density - 1.0, -jnp.inf)
     c_end, p_end = jnp.max(compression), jnp.argmax(compression).astype(jnp.int32)
@@ -169,11 +171,14 @@ def close_chunk(stats: StepStats, faults: Fault, rho, system: System, check: Fau
         (stats.max_compression.at[-1].max(c_end),
          stats.compressed_particle.at[-1].set(jnp.where(worse, p_end, stats.compressed_particle[-1])),
          stats.overflow.at[-1].set(stats.overflow[-1] | overflow)))
-    dense = (faults.code[-1] == 0) & (c_end > check.density_tolerance.astype(c_end.dtype))
     code = jnp.asarray(FAULTS.index("density error beyond its tolerance") + 1, faults.code.dtype)
+    over = c_end > check.density_tolerance.astype(c_end.dtype)
+    value_end = c_end.astype(faults.value.dtype)
+    # a new density fault, or the last step's own one with the larger of the two states' values
+    dense = over & ((faults.code[-1] == 0) | ((faults.code[-1] == code) & (value_end > faults.value[-1])))
     faults = Fault(code=faults.code.at[-1].set(jnp.where(dense, code, faults.code[-1])),
                    particle=faults.particle.at[-1].set(jnp.where(dense, p_end, faults.particle[-1])),
-                   value=faults.value.at[-1].set(jnp.where(dense, c_end.astype(faults.value.dtype), faults.value[-1])))
+                   value=faults.value.at[-1].set(jnp.where(dense, value_end, faults.value[-1])))
     return stats, faults
 
 

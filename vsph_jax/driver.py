@@ -244,9 +244,11 @@ def _host_state(state: State) -> dict:
 DEFAULT_FORMAT = {"wcsph": "dense", "isph": "dense"}
 
 
-def _rebuilt_every_step(setup: Setup, system: System, cfl: float | None, projection_options: dict) -> bool:
+def _rebuilt_every_step(setup: Setup, system: System, cfl: float | None, projection_options: dict, dt: float) -> bool:
     """Whether a projection run at the speed-adaptive step ``cfl`` would rebuild its list at almost every step, so
-    that it runs better without a skin (``simulate`` then replaces the setup's skin by 0).
+    that it runs better without a skin (``simulate`` then replaces the setup's skin by 0, for a dense list, and records
+    ``neighbor_skin = 0`` in the run's configuration, so that a checkpoint resumes only so). ``dt``: the run's planned
+    step (``plan_steps``), the ceiling of the speed-adaptive one.
 
     A list with a skin is rebuilt once some particle has moved ``skin / 2``; a step at the advective limit moves the
     fastest one ``cfl h`` (at most: the speed-free limits and the planned dt bound a step too, which at the scene's
@@ -274,7 +276,7 @@ def _rebuilt_every_step(setup: Setup, system: System, cfl: float | None, project
     # body force; and the planned dt, the ceiling) keep the step short for the scene's reference speed: a slow, viscous
     # flow (Poiseuille: 2e-4 h a step) would rebuild a list without a skin at every step for nothing
     speed_free = [v for k, v in setup.dt_limits.items() if v is not None and k not in ("advective", "acoustic")]
-    step = min([setup.dt] + speed_free)
+    step = min([dt] + speed_free)
     speed = float(setup.scene.reference_speed)
     reach = cfl * float(system.model.h)
     if speed > 0:
@@ -386,10 +388,17 @@ def simulate(
         # resuming: the checkpoint's format (one written while sparse was the explicit scheme's default resumes)
         saved = resume.config.get("neighbor_format") if resume is not None else None
         neighbor_format = saved if saved in FORMATS else DEFAULT_FORMAT.get(method, "dense")
+    plan = plan_steps(t_end, setup.dt, frame_interval, max_chunk)
+    # the scene's wall contact and projection form unless the caller chose otherwise
+    merged_options = scene.projection_options | (projection_options or {}) if method == "isph" else projection_options
+    skinless = (method == "isph" and nbrs is None and neighbor_format == "dense"
+                and _rebuilt_every_step(setup, system, cfl, merged_options, plan[0]))
     config = run_config(setup, method, t_end, frame_interval, neighbor_format, max_chunk, float(tolerance), adaptive,
                         max_halvings, custom_system, projection_options, cfl)
     if energy_tolerance is not None:
         config["energy_tolerance"] = float(energy_tolerance)
+    if skinless:  # its checkpoints hold a list without a skin: a resume must run without one too
+        config["neighbor_skin"] = 0.0
     if resume is not None:
         resume.check_matches(config)  # first: a checkpoint of the other method says so in its own words
     if method != setup.method:
@@ -399,13 +408,11 @@ def simulate(
         from .projection import check_model
 
         check_model(system)  # before any work
-        # the scene's wall contact and projection form unless the caller chose otherwise
-        projection_options = scene.projection_options | (projection_options or {})
-        if nbrs is None and _rebuilt_every_step(setup, system, cfl, projection_options):
-            setup = dataclasses.replace(setup, skin=0.0)  # see _rebuilt_every_step
+        projection_options = merged_options
+    if skinless:
+        setup = dataclasses.replace(setup, skin=0.0)  # see _rebuilt_every_step
     search = setup.neighbor_search(neighbor_format, space=system.space)
     pressure_init, step_fn = make_step(method, search, projection_options)
-    plan = plan_steps(t_end, setup.dt, frame_interval, max_chunk)
     dt, chunk, chunks_per_frame, n_frames = plan
     if resume is not None and list(plan) != resume.progress["plan"]:
         raise CheckpointError(f"checkpoint's chunk plan {resume.progress['plan']} differs from this run's {list(plan)}")

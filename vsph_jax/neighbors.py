@@ -540,8 +540,14 @@ class NeighborSearch(eqx.Module):
             moved = self.space.displacement_fn(internal, nbrs.reference_position)
             far = jnp.any(dot(moved, moved) > (0.5 * self.skin) ** 2)
             return jax.lax.cond(far, lambda nb: self._rebuild_dense(internal, nb), lambda nb: nb, nbrs)
-        with jax.numpy_rank_promotion("allow"):
-            return self._fns.update(internal, nbrs)
+
+        def jax_md_update(nb):
+            with jax.numpy_rank_promotion("allow"):
+                return self._fns.update(internal, nb)
+
+        if self.skin == 0:  # jax-md rebuilds a list without a skin at every update: not where nothing moved
+            return jax.lax.cond(jnp.any(internal != nbrs.reference_position), jax_md_update, lambda nb: nb, nbrs)
+        return jax_md_update(nbrs)
 
     def _dense_candidates(self, internal: jax.Array, cl) -> tuple[jax.Array, jax.Array]:
         """The candidates of each particle's 3^d cells in jax-md's order (the cells of its
