@@ -41,7 +41,7 @@ from .lagrangian import System
 from .particles import State
 
 __all__ = ["StepStats", "step_stats", "time_step_limits", "reduce_stats", "FaultCheck", "Fault", "FAULTS",
-           "DENSITY_TOLERANCE", "close_chunk"]
+           "DENSITY_TOLERANCE", "close_chunk", "compression"]
 
 #: fault codes (index + 1) and their reasons, in the order of precedence
 FAULTS = ("non-finite position or velocity", "particle left the domain", "fluid particle crossed a wall",
@@ -71,6 +71,11 @@ class StepStats(eqx.Module):
     compressed_particle: jax.Array
 
 
+def compression(rho, system: System) -> jax.Array:
+    """rho / rho0 - 1 of each fluid particle, -inf elsewhere: the density error that the faults check."""
+    return jnp.where(system.particles.fluid, rho / system.model.rest_density - 1.0, -jnp.inf)
+
+
 def step_stats(state: State, rho, system: System, energy, overflow, solver_residual=None, solver_failed=None,
                free_surface=None) -> StepStats:
     """Per-step scalars. ``volume`` is the fluid volume sum m/rho at x_n; the solver fields
@@ -79,8 +84,7 @@ def step_stats(state: State, rho, system: System, energy, overflow, solver_resid
     ``compressed_particle`` is the fluid particle of ``max_compression``."""
     fluid = system.particles.fluid
     speed = jnp.sqrt(jnp.sum(state.velocity**2, axis=-1))
-    rho0 = system.model.rest_density
-    compression = jnp.where(fluid, rho / rho0 - 1.0, -jnp.inf)
+    error = compression(rho, system)
     finite_i = jnp.all(jnp.isfinite(state.position), axis=-1) & jnp.all(jnp.isfinite(state.velocity), axis=-1)
     finite = jnp.all(finite_i)
     inside = system.space.inside(state.position)
@@ -88,7 +92,7 @@ def step_stats(state: State, rho, system: System, energy, overflow, solver_resid
     return StepStats(
         time=state.time,
         max_speed=jnp.max(jnp.where(fluid, speed, 0.0)),
-        max_compression=jnp.max(compression),
+        max_compression=jnp.max(error),
         energy=energy,
         nonfinite=~finite,
         escaped=~jnp.all(inside),
@@ -98,7 +102,7 @@ def step_stats(state: State, rho, system: System, energy, overflow, solver_resid
         solver_failed=jnp.asarray(False if solver_failed is None else solver_failed),
         free_surface=jnp.asarray(0 if free_surface is None else free_surface, jnp.int32),
         fault_particle=fault_particle.astype(jnp.int32),
-        compressed_particle=jnp.argmax(compression).astype(jnp.int32),
+        compressed_particle=jnp.argmax(error).astype(jnp.int32),
     )
 
 
@@ -162,9 +166,8 @@ def close_chunk(stats: StepStats, faults: Fault, rho, system: System, check: Fau
     The last step's own fault, if any, comes first (a density fault of its own takes the larger value). A step's
     density fault is reported with that step's number and time but measures the state before it; the one folded
     in here measures the state the last step made."""
-    fluid = system.particles.fluid
-    compression = jnp.where(fluid, rho / system.model.rest_density - 1.0, -jnp.inf)
-    c_end, p_end = jnp.max(compression), jnp.argmax(compression).astype(jnp.int32)
+    error = compression(rho, system)
+    c_end, p_end = jnp.max(error), jnp.argmax(error).astype(jnp.int32)
     worse = c_end > stats.max_compression[-1]
     stats = eqx.tree_at(
         lambda s: (s.max_compression, s.compressed_particle, s.overflow), stats,

@@ -244,6 +244,14 @@ def _host_state(state: State) -> dict:
 DEFAULT_FORMAT = {"wcsph": "dense", "isph": "dense"}
 
 
+def speed_free_limit(setup: Setup, method: str) -> float:
+    """The smallest of the setup's limits on dt that do not depend on the flow's speed (viscous, body force; the
+    acoustic one too for the explicit scheme, whose sound speed is fixed), ``inf`` if none: what bounds a
+    speed-adaptive step (``simulate(cfl=...)``) besides the speed."""
+    skip = ("advective", "acoustic") if method == "isph" else ("advective",)
+    return min((v for k, v in setup.dt_limits.items() if v is not None and k not in skip), default=math.inf)
+
+
 def _rebuilt_every_step(setup: Setup, system: System, cfl: float | None, projection_options: dict, dt: float) -> bool:
     """Whether a projection run at the speed-adaptive step ``cfl`` would rebuild its list at almost every step, so
     that it runs better without a skin (``simulate`` then replaces the setup's skin by 0, for a dense list, and records
@@ -275,8 +283,7 @@ def _rebuilt_every_step(setup: Setup, system: System, cfl: float | None, project
     # a step's reach: cfl h at the advective limit, less where the limits that do not depend on the speed (viscous,
     # body force; and the planned dt, the ceiling) keep the step short for the scene's reference speed: a slow, viscous
     # flow (Poiseuille: 2e-4 h a step) would rebuild a list without a skin at every step for nothing
-    speed_free = [v for k, v in setup.dt_limits.items() if v is not None and k not in ("advective", "acoustic")]
-    step = min([dt] + speed_free)
+    step = min(dt, speed_free_limit(setup, "isph"))
     speed = float(setup.scene.reference_speed)
     reach = cfl * float(system.model.h)
     if speed > 0:
@@ -446,9 +453,7 @@ def simulate(
     compiled = {}
     if cfl is not None:
         # the speed-adaptive step: its least m from the limits that do not depend on the speed, once
-        skip = ("advective", "acoustic") if method == "isph" else ("advective",)
-        other_limit = min((v for k, v in setup.dt_limits.items() if v is not None and k not in skip), default=math.inf)
-        least_m = max(1, math.ceil(dt / other_limit - 1e-9))
+        least_m = max(1, math.ceil(dt / speed_free_limit(setup, method) - 1e-9))
         smoothing = float(system.model.h)
 
     def sub_chunks(s) -> int:
