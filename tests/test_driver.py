@@ -223,6 +223,37 @@ def test_a_chunk_checks_the_density_of_its_final_state(dam):
     assert float(faults.value[-1]) == pytest.approx(max(c[k + 2], c[k + 3]), rel=1e-9)  # the larger of its two
 
 
+def test_with_shifting_a_chunk_checks_its_final_state_as_the_next_step_sees_it():
+    """With particle shifting a step shifts the state it is given and measures the compression there, so a chunk's
+    closing check measures its final state shifted as the next step shifts it (``driver._density_as_stepped_from``):
+    the last step's value is the larger of its own and the next step's. The final state unshifted is more compressed
+    in some of these steps, and measured there the record's Taylor-Green run stopped at t = 0.2 (6.9 % against the
+    shifted 4.5 %)."""
+    scene = scenes.apply_overrides(scenes.preset("taylor_green"), {
+        "projection": "standard", "shifting": "0.8", "shifting_scale": "speed", "perturbation": "0.05",
+        "kernel": "wendland_c2", "h_factor": "1.85", "pressure_stabilization": "0.2", "dx": "0.05"})  # the record's
+    setup = scenes.build(scene, dtype=jnp.float64, method="isph")
+    system, search = setup.system, setup.neighbor_search()
+    init, step = driver.make_step("isph", search, scene.projection_options)
+    dt = jnp.asarray(setup.dt)
+    state, nbrs = setup.state, search.allocate(setup.state.position)
+    state, _ = init(state, nbrs, system, dt)
+    lower, upper, top = (jnp.asarray(b) for b in setup.wall_bounds())
+    check = FaultCheck(density_tolerance=jnp.asarray(np.inf), wall_lower=lower, wall_upper=upper, wall_top=top)
+    plain, closed = driver.chunk_function(step, 1), driver.chunk_function(step, 1, search=search)
+    rho0 = float(system.model.rest_density)
+    unshifted_larger = 0
+    for _ in range(3):
+        new, new_nbrs, (own, _) = plain(state, nbrs, system, dt, check)
+        _, _, (following, _) = plain(new, new_nbrs, system, dt, check)
+        _, _, (stats, _) = closed(state, nbrs, system, dt, check)
+        expected = max(float(own.max_compression[0]), float(following.max_compression[0]))
+        assert float(stats.max_compression[0]) == pytest.approx(expected, rel=1e-12)
+        raw = float(jnp.max(density(new.position, system, pairs_of(search.allocate(new.position))) / rho0 - 1.0))
+        unshifted_larger += raw > expected + 1e-6
+        state, nbrs = new, new_nbrs
+    assert unshifted_larger  # the test tells the two apart
+
 def test_a_list_without_a_skin_is_not_rebuilt_where_nothing_moved():
     """NeighborSearch.update of a list without a skin rebuilds wherever a particle moved at all, and only there (a
     driver's chunk ends with an update, which the next step's would otherwise repeat), for the dense list with its

@@ -154,7 +154,8 @@ def chunk_function(step_fn, n_steps: int, check: FaultCheck | None = None, searc
     With ``search`` (the run's) a checked chunk ends by updating the list at its final state and measuring the
     density there (:func:`~vsph_jax.diagnostics.close_chunk`): every state the chunk makes is checked within it,
     and the list it returns holds the pairs of its final state (a frame's densities; a list without a skin is
-    then not rebuilt again by the next step: :meth:`~vsph_jax.neighbors.NeighborSearch.update`)."""
+    then not rebuilt again by the next step: :meth:`~vsph_jax.neighbors.NeighborSearch.update`). With particle
+    shifting the density checked is that of the final state shifted (:func:`_density_as_stepped_from`)."""
 
     def chunk(state, nbrs, system, dt, check=None):
         def body(carry, _):
@@ -166,11 +167,33 @@ def chunk_function(step_fn, n_steps: int, check: FaultCheck | None = None, searc
         (state, nbrs), out = jax.lax.scan(body, (state, nbrs), None, length=n_steps)
         if check is not None and search is not None:
             nbrs = search.update(state.position, nbrs)
-            rho = density(state.position, system, pairs_of(nbrs))
-            out = close_chunk(*out, rho, system, check, did_overflow(nbrs))
+            rho, overflow = _density_as_stepped_from(state, nbrs, system, dt, search)
+            out = close_chunk(*out, rho, system, check, overflow | did_overflow(nbrs))
         return state, nbrs, out
 
     return jax.jit(chunk)
+
+
+def _density_as_stepped_from(state: State, nbrs, system: System, dt, search: NeighborSearch):
+    """The density that the next step's stats would measure at ``state`` (``nbrs`` updated there), and whether a
+    list update for it overflowed.
+
+    A step's ``max_compression`` is that of the configuration it works on. With particle shifting
+    (``system.model.shifting``, both schemes) a step first shifts the state it is given and then measures the density
+    at the shifted positions (:mod:`vsph_jax.shifting`), so the closing check of a chunk shifts the final state as
+    the next step would (at this chunk's ``dt``; the shift is discarded, the next step makes it again) and measures
+    there. Measured unshifted, the record's Taylor-Green run (50 x 50, the projection's standard form, shifting 0.8 at
+    the speed scale) stopped at t = 0.2 on a compression of 6.9 % at the end of its second frame chunk, which the shift
+    brings to 4.5 % before the next step's solve (2026-12-23, thirty-first session); the run had reached t = 2 at
+    2.7 % before each chunk checked its final state. Without shifting it is the density at the final state."""
+    pairs = pairs_of(nbrs)
+    rho = density(state.position, system, pairs)
+    shifting = system.model.shifting
+    if shifting is None:
+        return rho, jnp.zeros((), bool)
+    x, _ = shifting(state.position, state.velocity, rho, system, pairs, dt)
+    shifted = search.update(x, nbrs)  # only for this density: the list returned stays the final state's
+    return density(x, system, pairs_of(shifted)), did_overflow(shifted)
 
 
 def frame_data(state: State, nbrs, system: System, method: str, dt=0.0) -> dict:
