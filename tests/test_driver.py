@@ -290,6 +290,9 @@ def test_a_projection_at_a_large_cfl_runs_without_a_skin():
     assert not driver._rebuilt_every_step(setup, setup.system, 0.9 * limit, opts, setup.dt)
     assert not driver._rebuilt_every_step(setup, setup.system, None, opts, setup.dt)
     assert not driver._rebuilt_every_step(setup, setup.system, 1.0, opts | {"constraint": "position"}, setup.dt)
+    shifted = scenes.build(scenes.apply_overrides(scene, {"shifting": "0.3"}), dtype=jnp.float64, method="isph")
+    shifted = dataclasses.replace(shifted, dt=setup.dt)  # moved twice a step: a list without a skin rebuilds more
+    assert shifted.skin == setup.skin and not driver._rebuilt_every_step(shifted, shifted.system, 1.0, opts, shifted.dt)
     own = scenes.build(dataclasses.replace(scene, skin=scenes.SKIN["isph"]), dtype=jnp.float64, method="isph")
     own = dataclasses.replace(own, dt=setup.dt)
     assert own.skin == setup.skin and not driver._rebuilt_every_step(own, own.system, 1.0, opts, own.dt)

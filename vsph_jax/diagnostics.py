@@ -162,7 +162,9 @@ def close_chunk(stats: StepStats, faults: Fault, rho, system: System, check: Fau
     step, whose state is already compressed: redoing that chunk at a smaller dt (``simulate(adaptive=True)``)
     cannot undo it (2026-12-23, SPlisHSPlasH's dam break with ``cfl = 0.75``: four halvings of the chunk
     after the far-wall impact, each with the same 14.9 % at its first step, then the run failed). ``rho``: the
-    density at the chunk's final state, with the list updated there (whose ``overflow`` it also folds in).
+    density that the next step would measure at the chunk's final state (there, or where particle shifting moves
+    it first: ``driver._density_as_stepped_from``), with the list updated there (whose ``overflow`` it also folds
+    in).
     The last step's own fault, if any, comes first (a density fault of its own takes the larger value). A step's
     density fault is reported with that step's number and time but measures the state before it; the one folded
     in here measures the state the last step made."""

@@ -298,8 +298,10 @@ def _rebuilt_every_step(setup: Setup, system: System, cfl: float | None, project
     13-15 % and the check saw it only in the next chunk, where halving could not help; fixed by the chunk's
     check of its final state, ``chunk_function``.) Not where the scene sets its ``skin`` (the user's choice
     stands), nor for the position level, which needs a skin (``scenes.build`` refuses ``skin = 0`` there), nor
-    with a caller's own list."""
-    if cfl is None or setup.scene.skin is not None or not setup.skin > 0:
+    with a caller's own list, nor with particle shifting: a step moves its particles twice then (the shift, then the
+    step), and a list without a skin would be rebuilt at both and at each chunk's closing check of the shifted final
+    state (``_density_as_stepped_from``), three compactions a step against at most one and the support's selection."""
+    if cfl is None or setup.scene.skin is not None or not setup.skin > 0 or system.model.shifting is not None:
         return False
     if projection_options.get("constraint", "velocity") == "position":
         return False
