@@ -185,7 +185,10 @@ def _density_as_stepped_from(state: State, nbrs, system: System, dt, search: Nei
     there. Measured unshifted, the record's Taylor-Green run (50 x 50, the projection's standard form, shifting 0.8 at
     the speed scale) stopped at t = 0.2 on a compression of 6.9 % at the end of its second frame chunk, which the shift
     brings to 4.5 % before the next step's solve (2026-12-23, thirty-first session); the run had reached t = 2 at
-    2.7 % before each chunk checked its final state. Without shifting it is the density at the final state."""
+    2.7 % before each chunk checked its final state. The shift and the second density cost: that run with the
+    speed-adaptive step (``cfl = 0.5``, so chunks of one step, 120 steps), five pairs in turn against the code before
+    any closing check, 1.05-1.42 of its run time, median 1.07. Without shifting it is the density at the final
+    state."""
     pairs = pairs_of(nbrs)
     rho = density(state.position, system, pairs)
     shifting = system.model.shifting
@@ -300,7 +303,9 @@ def _rebuilt_every_step(setup: Setup, system: System, cfl: float | None, project
     stands), nor for the position level, which needs a skin (``scenes.build`` refuses ``skin = 0`` there), nor
     with a caller's own list, nor with particle shifting: a step moves its particles twice then (the shift, then the
     step), and a list without a skin would be rebuilt at both and at each chunk's closing check of the shifted final
-    state (``_density_as_stepped_from``), three compactions a step against at most one and the support's selection."""
+    state (``_density_as_stepped_from``), three compactions a step against at most one and the support's selection
+    (the Taylor-Green record with ``cfl = 0.5``, 120 steps, two pairs in turn: with the scene's ``skin = 0`` 3.26 /
+    3.95 s against 2.09 / 2.67 s with the skin)."""
     if cfl is None or setup.scene.skin is not None or not setup.skin > 0 or system.model.shifting is not None:
         return False
     if projection_options.get("constraint", "velocity") == "position":
