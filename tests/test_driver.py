@@ -234,20 +234,19 @@ def test_with_shifting_a_chunk_checks_its_final_state_as_the_next_step_sees_it()
         "kernel": "wendland_c2", "h_factor": "1.85", "pressure_stabilization": "0.2", "dx": "0.05"})  # the record's
     setup = scenes.build(scene, dtype=jnp.float64, method="isph")
     system, search = setup.system, setup.neighbor_search()
-    init, step = driver.make_step("isph", search, scene.projection_options)
+    step = driver.make_step("isph", search, scene.projection_options)[1]  # standard form: no starting pressure
     dt = jnp.asarray(setup.dt)
     state, nbrs = setup.state, search.allocate(setup.state.position)
-    state, _ = init(state, nbrs, system, dt)
     lower, upper, top = (jnp.asarray(b) for b in setup.wall_bounds())
     check = FaultCheck(density_tolerance=jnp.asarray(np.inf), wall_lower=lower, wall_upper=upper, wall_top=top)
-    plain, closed = driver.chunk_function(step, 1), driver.chunk_function(step, 1, search=search)
+    one, closed = jax.jit(step), driver.chunk_function(step, 1, search=search)
     rho0 = float(system.model.rest_density)
     unshifted_larger = 0
     for _ in range(3):
-        new, new_nbrs, (own, _) = plain(state, nbrs, system, dt, check)
-        _, _, (following, _) = plain(new, new_nbrs, system, dt, check)
+        new, new_nbrs, own = one(state, nbrs, system, dt)  # a step's stats: the state it starts from, shifted
+        following = one(new, new_nbrs, system, dt)[2]
         _, _, (stats, _) = closed(state, nbrs, system, dt, check)
-        expected = max(float(own.max_compression[0]), float(following.max_compression[0]))
+        expected = max(float(own.max_compression), float(following.max_compression))
         assert float(stats.max_compression[0]) == pytest.approx(expected, rel=1e-12)
         raw = float(jnp.max(density(new.position, system, pairs_of(search.allocate(new.position))) / rho0 - 1.0))
         unshifted_larger += raw > expected + 1e-6
