@@ -66,6 +66,20 @@ def test_taylor_green_small_records_each_method(tmp_path):
         assert r["failure"] is not None or r["frames"][-1]["time"] > 0.19  # ran to the end or says why
 
 
+def test_taylor_green_projection_with_shifting_runs_through_its_early_clustering(tmp_path):
+    """The projection's Taylor-Green settings of the benchmarks and the 2026-12-18 record (standard form, shifting
+    0.3 a step, jitter 0.05 dx, Wendland at h = 1.85 dx; the stability map: stable to t = 10 at 30 x 30) at 30 x 30 to
+    t = 0.5: through t = 0.2, where the unshifted state at a chunk's end is 6.2 % compressed and the shifted one the
+    next step solves on is not (measured 2026-12-23; a closing check of the unshifted state stopped this run there)."""
+    settings = ["projection=standard", "shifting=0.3", "perturbation=0.05", "cfl=0.5", "kernel=wendland_c2",
+                "h_factor=1.85", "pressure_stabilization=0.2", "neighbor_capacity=1.25"]
+    argv = ["--methods", "isph", "--n", "30", "--t-end", "0.5", "--out", str(tmp_path)]
+    assert _script("validate_taylor_green").main(argv + [a for s in settings for a in ("--set", s)]) == 0
+    (run,) = json.loads((tmp_path / "validate_taylor_green_shifting_isph.json").read_text())["runs"]
+    assert run["failure"] is None and run["frames"][-1]["time"] > 0.49
+    assert run["max_abs_speed_error"] < 0.1  # measured 4.3 %
+
+
 @pytest.mark.slow
 def test_constraint_drift_small(tmp_path):
     assert _script("constraint_drift").main(["--small", "--out", str(tmp_path)]) == 0
