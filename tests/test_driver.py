@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 from vsph_jax import checkpoint as ck
-from vsph_jax import cli, driver, scenes
+from vsph_jax import cli, driver, neighbors, scenes
 from vsph_jax.diagnostics import FAULTS, FaultCheck
 from vsph_jax.lagrangian import density
-from vsph_jax.neighbors import neighbor_search, pairs_of
+from vsph_jax.neighbors import did_overflow, neighbor_search, pairs_of
 from vsph_jax.particles import FLUID
 
 SMALL = dict(dx=0.1, t_end=0.1, frame_interval=0.05)
@@ -223,18 +223,21 @@ def test_a_chunk_checks_the_density_of_its_final_state(dam):
     assert float(faults.value[-1]) == pytest.approx(max(c[k + 2], c[k + 3]), rel=1e-9)  # the larger of its two
 
 
-def test_with_shifting_a_chunk_checks_its_final_state_as_the_next_step_sees_it():
+@pytest.mark.parametrize("method", ["isph", "wcsph"])
+def test_with_shifting_a_chunk_checks_its_final_state_as_the_next_step_sees_it(method):
     """With particle shifting a step shifts the state it is given and measures the compression there, so a chunk's
     closing check measures its final state shifted as the next step shifts it (``driver._density_as_stepped_from``):
     the last step's value is the larger of its own and the next step's. The final state unshifted is more compressed
     in some of these steps, and measured there the record's Taylor-Green run stopped at t = 0.2 (6.9 % against the
-    shifted 4.5 %)."""
+    shifted 4.5 %). An overflow of the list's update at the shifted state reaches the list returned, with its bits
+    (what the driver's reallocation grows)."""
     scene = scenes.apply_overrides(scenes.preset("taylor_green"), {
         "projection": "standard", "shifting": "0.8", "shifting_scale": "speed", "perturbation": "0.05",
         "kernel": "wendland_c2", "h_factor": "1.85", "pressure_stabilization": "0.2", "dx": "0.05"})  # the record's
-    setup = scenes.build(scene, dtype=jnp.float64, method="isph")
+    setup = scenes.build(scene, dtype=jnp.float64, method=method)
     system, search = setup.system, setup.neighbor_search()
-    step = driver.make_step("isph", search, scene.projection_options)[1]  # standard form: no starting pressure
+    # the projection's standard form does not use a starting pressure
+    step = driver.make_step(method, search, scene.projection_options if method == "isph" else None)[1]
     dt = jnp.asarray(setup.dt)
     state, nbrs = setup.state, search.allocate(setup.state.position)
     lower, upper, top = (jnp.asarray(b) for b in setup.wall_bounds())
@@ -242,7 +245,7 @@ def test_with_shifting_a_chunk_checks_its_final_state_as_the_next_step_sees_it()
     one, closed = jax.jit(step), driver.chunk_function(step, 1, search=search)
     rho0 = float(system.model.rest_density)
     unshifted_larger = 0
-    for _ in range(3):
+    for _ in range(3 if method == "isph" else 8):  # measured: the first step tells them apart (isph), the sixth (wcsph)
         new, new_nbrs, own = one(state, nbrs, system, dt)  # a step's stats: the state it starts from, shifted
         following = one(new, new_nbrs, system, dt)[2]
         _, _, (stats, _) = closed(state, nbrs, system, dt, check)
@@ -252,6 +255,20 @@ def test_with_shifting_a_chunk_checks_its_final_state_as_the_next_step_sees_it()
         unshifted_larger += raw > expected + 1e-6
         state, nbrs = new, new_nbrs
     assert unshifted_larger  # the test tells the two apart
+    if method == "wcsph":
+        return
+    partition, _ = neighbors._jax_md()
+    cells = partition.PartitionErrorCode.CELL_LIST_OVERFLOW
+
+    class CellsRunOutWhereShifted:  # the search's update at the shifted positions overflows the cell list
+        def update(self, position, nb):
+            return dataclasses.replace(nb, error=nb.error.update(cells, True))
+
+    assert not bool(did_overflow(nbrs))
+    _, returned = driver._density_as_stepped_from(state, nbrs, system, dt, CellsRunOutWhereShifted())
+    assert bool(did_overflow(returned)) and "cell list" in neighbors.overflow_reason(returned)
+    np.testing.assert_array_equal(np.asarray(returned.idx), np.asarray(nbrs.idx))  # the final state's pairs
+
 
 def test_a_list_without_a_skin_is_not_rebuilt_where_nothing_moved():
     """NeighborSearch.update of a list without a skin rebuilds wherever a particle moved at all, and only there (a

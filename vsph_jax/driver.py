@@ -167,25 +167,30 @@ def chunk_function(step_fn, n_steps: int, check: FaultCheck | None = None, searc
         (state, nbrs), out = jax.lax.scan(body, (state, nbrs), None, length=n_steps)
         if check is not None and search is not None:
             nbrs = search.update(state.position, nbrs)
-            rho, overflow = _density_as_stepped_from(state, nbrs, system, dt, search)
-            out = close_chunk(*out, rho, system, check, overflow | did_overflow(nbrs))
+            rho, nbrs = _density_as_stepped_from(state, nbrs, system, dt, search)
+            out = close_chunk(*out, rho, system, check, did_overflow(nbrs))
         return state, nbrs, out
 
     return jax.jit(chunk)
 
 
 def _density_as_stepped_from(state: State, nbrs, system: System, dt, search: NeighborSearch):
-    """The density that the next step's stats would measure at ``state`` (``nbrs`` updated there), and whether a
-    list update for it overflowed.
+    """The density that the next step's stats would measure at ``state`` (``nbrs`` updated there), and ``nbrs``
+    with the error bits of the list update that density needed.
 
     A step's ``max_compression`` is that of the configuration it works on. With particle shifting
     (``system.model.shifting``, both schemes) a step first shifts the state it is given and then measures the density
     at the shifted positions (:mod:`vsph_jax.shifting`), so the closing check of a chunk shifts the final state as
-    the next step would (at this chunk's ``dt``; the shift is discarded, the next step makes it again) and measures
-    there. Measured unshifted, the record's Taylor-Green run (50 x 50, the projection's standard form, shifting 0.8 at
-    the speed scale) stopped at t = 0.2 on a compression of 6.9 % at the end of its second frame chunk, which the shift
-    brings to 4.5 % before the next step's solve (2026-12-23, thirty-first session); the run had reached t = 2 at
-    2.7 % before each chunk checked its final state. The shift and the second density cost: that run with the
+    the next step would and measures there. The shift is discarded (the next step makes it again); the list's update
+    for it is too, but not its error bits: they go onto the list returned, so that an overflow there (the cell list's,
+    say) grows what ran out when the driver reallocates (:meth:`~vsph_jax.neighbors.NeighborSearch.reallocate` reads
+    them). The shift is this chunk's ``dt``'s: with ``shifting_scale = "speed"``, whose shift grows with dt, the next
+    chunk may shift more or less (after a halving it starts again from the planned dt; with ``cfl`` its dt follows the
+    speed), so the check is that of the next step at this chunk's dt. Measured unshifted, the record's Taylor-Green
+    run (50 x 50, the projection's standard form, shifting 0.8 at the speed scale) stopped at t = 0.2 on a compression
+    of 6.9 % at the end of its second frame chunk, which the shift brings to 4.5 % before the next step's solve
+    (2026-12-23, thirty-first session); the run had reached t = 2 (max-speed error 2.7 %) before each chunk checked
+    its final state. The shift and the second density cost: that run with the
     speed-adaptive step (``cfl = 0.5``, so chunks of one step, 120 steps), five pairs in turn against the code before
     any closing check, 1.05-1.42 of its run time, median 1.07. Without shifting it is the density at the final
     state."""
@@ -193,10 +198,11 @@ def _density_as_stepped_from(state: State, nbrs, system: System, dt, search: Nei
     rho = density(state.position, system, pairs)
     shifting = system.model.shifting
     if shifting is None:
-        return rho, jnp.zeros((), bool)
+        return rho, nbrs
     x, _ = shifting(state.position, state.velocity, rho, system, pairs, dt)
-    shifted = search.update(x, nbrs)  # only for this density: the list returned stays the final state's
-    return density(x, system, pairs_of(shifted)), did_overflow(shifted)
+    shifted = search.update(x, nbrs)  # only for this density: the list returned holds the final state's pairs
+    # error bits stay set through an update, so the copy's hold those of nbrs too
+    return density(x, system, pairs_of(shifted)), dataclasses.replace(nbrs, error=shifted.error)
 
 
 def frame_data(state: State, nbrs, system: System, method: str, dt=0.0) -> dict:
@@ -303,7 +309,8 @@ def _rebuilt_every_step(setup: Setup, system: System, cfl: float | None, project
     stands), nor for the position level, which needs a skin (``scenes.build`` refuses ``skin = 0`` there), nor
     with a caller's own list, nor with particle shifting: a step moves its particles twice then (the shift, then the
     step), and a list without a skin would be rebuilt at both and at each chunk's closing check of the shifted final
-    state (``_density_as_stepped_from``), three compactions a step against at most one and the support's selection
+    state (``_density_as_stepped_from``): in chunks of one step (``cfl``) three compactions a step against at most one
+    and the support's selection
     (the Taylor-Green record with ``cfl = 0.5``, 120 steps, two pairs in turn: with the scene's ``skin = 0`` 3.26 /
     3.95 s against 2.09 / 2.67 s with the skin)."""
     if cfl is None or setup.scene.skin is not None or not setup.skin > 0 or system.model.shifting is not None:
