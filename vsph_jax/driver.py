@@ -207,7 +207,10 @@ def _density_as_stepped_from(state: State, nbrs, system: System, dt, search: Nei
 
 def frame_data(state: State, nbrs, system: System, method: str, dt=0.0) -> dict:
     r"""Host arrays for one output frame; density is evaluated at the frame's positions, with ``nbrs`` (which must
-    hold their pairs: the driver's chunks return a list updated at their final state, ``chunk_function``).
+    hold their pairs: the driver's chunks return a list updated at their final state, ``chunk_function``). With
+    particle shifting a frame holds the state before the next step's shift, while a run's compression figures (step
+    stats, faults, the summary) are those of the shifted states the steps solve on (``_density_as_stepped_from``):
+    the Taylor-Green record's frame at t = 0.2 s holds 6.9 %, its stats 4.5 %.
 
     ``velocity`` is the state's: for fluid particles the staggered :math:`v^{n-1/2}` of both schemes, the
     mean velocity of the last step, which belongs to its midpoint :math:`x^n - \tfrac{\Delta t}{2} v^{n-1/2}`
