@@ -244,15 +244,19 @@ def test_with_shifting_a_chunk_checks_its_final_state_as_the_next_step_sees_it(m
     check = FaultCheck(density_tolerance=jnp.asarray(np.inf), wall_lower=lower, wall_upper=upper, wall_top=top)
     one, closed = jax.jit(step), driver.chunk_function(step, 1, search=search)
     rho0 = float(system.model.rest_density)
+
+    @jax.jit
+    def unshifted(position, nb):  # the compression of a state as it is
+        return jnp.max(density(position, system, pairs_of(search.update(position, nb))) / rho0 - 1.0)
+
     unshifted_larger = 0
     for _ in range(3 if method == "isph" else 8):  # measured: the first step tells them apart (isph), the sixth (wcsph)
         new, new_nbrs, own = one(state, nbrs, system, dt)  # a step's stats: the state it starts from, shifted
         following = one(new, new_nbrs, system, dt)[2]
-        _, _, (stats, _) = closed(state, nbrs, system, dt, check)
+        _, end_nbrs, (stats, _) = closed(state, nbrs, system, dt, check)
         expected = max(float(own.max_compression), float(following.max_compression))
         assert float(stats.max_compression[0]) == pytest.approx(expected, rel=1e-12)
-        raw = float(jnp.max(density(new.position, system, pairs_of(search.allocate(new.position))) / rho0 - 1.0))
-        unshifted_larger += raw > expected + 1e-6
+        unshifted_larger += float(unshifted(new.position, end_nbrs)) > expected + 1e-6
         state, nbrs = new, new_nbrs
     assert unshifted_larger  # the test tells the two apart
     if method == "wcsph":
@@ -265,7 +269,8 @@ def test_with_shifting_a_chunk_checks_its_final_state_as_the_next_step_sees_it(m
             return dataclasses.replace(nb, error=nb.error.update(cells, True))
 
     assert not bool(did_overflow(nbrs))
-    _, returned = driver._density_as_stepped_from(state, nbrs, system, dt, CellsRunOutWhereShifted())
+    _, returned = jax.jit(lambda s, nb: driver._density_as_stepped_from(s, nb, system, dt, CellsRunOutWhereShifted()))(
+        state, nbrs)
     assert bool(did_overflow(returned)) and "cell list" in neighbors.overflow_reason(returned)
     np.testing.assert_array_equal(np.asarray(returned.idx), np.asarray(nbrs.idx))  # the final state's pairs
 
