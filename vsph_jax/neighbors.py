@@ -533,21 +533,24 @@ class NeighborSearch(eqx.Module):
         distance pass, the pairs in jax-md's order); the rest by jax-md's own update.
         """
         internal = self.space.internal(position)
-        if self.format == "dense" and nbrs.cell_list_fn is not None:
-            if self.skin == 0:  # rebuilt wherever the particles moved at all (a driver's chunk ends with an update)
-                moved = jnp.any(internal != nbrs.reference_position)
-                return jax.lax.cond(moved, lambda nb: self._rebuild_dense(internal, nb), lambda nb: nb, nbrs)
-            moved = self.space.displacement_fn(internal, nbrs.reference_position)
-            far = jnp.any(dot(moved, moved) > (0.5 * self.skin) ** 2)
-            return jax.lax.cond(far, lambda nb: self._rebuild_dense(internal, nb), lambda nb: nb, nbrs)
+        dense = self.format == "dense" and nbrs.cell_list_fn is not None
 
-        def jax_md_update(nb):
+        def rebuild(nb):
+            if dense:
+                return self._rebuild_dense(internal, nb)
             with jax.numpy_rank_promotion("allow"):
                 return self._fns.update(internal, nb)
 
-        if self.skin == 0:  # jax-md rebuilds a list without a skin at every update: not where nothing moved
-            return jax.lax.cond(jnp.any(internal != nbrs.reference_position), jax_md_update, lambda nb: nb, nbrs)
-        return jax_md_update(nbrs)
+        if self.skin == 0:
+            # rebuilt wherever the particles moved at all, and only there (a driver's chunk ends with an update, which
+            # the next step's would repeat; jax-md's own update rebuilds a list without a skin at every call)
+            stale = jnp.any(internal != nbrs.reference_position)
+        elif dense:
+            moved = self.space.displacement_fn(internal, nbrs.reference_position)
+            stale = jnp.any(dot(moved, moved) > (0.5 * self.skin) ** 2)
+        else:
+            return rebuild(nbrs)  # jax-md's update applies the skin itself
+        return jax.lax.cond(stale, rebuild, lambda nb: nb, nbrs)
 
     def _dense_candidates(self, internal: jax.Array, cl) -> tuple[jax.Array, jax.Array]:
         """The candidates of each particle's 3^d cells in jax-md's order (the cells of its
