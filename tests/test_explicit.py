@@ -119,3 +119,38 @@ def test_hydrostatic_tank_settles():
     assert len(errors) >= 10
     assert errors.mean(axis=0).max() < 0.05, errors.mean(axis=0)
     assert result.summary["diagnostics"]["max_speed"] < 0.1 * np.sqrt(g * H)
+
+
+@pytest.mark.parametrize("name,method,changes", [
+    ("taylor_green", "wcsph", {"shifting": 0.1}),        # Morris viscosity, shifting, periodic
+    ("cavity_re100", "wcsph", {}),                       # no-slip walls (the wall factor), a moving lid
+    ("dam_break", "wcsph", {}),                          # artificial viscosity, open tank
+    ("taylor_green", "isph", {"shifting": 0.1, "projection": "standard"}),
+    ("cavity_re100", "isph", {}),
+])
+def test_pair_sums_hold_no_pair_major_vectors(name, method, changes):
+    """Every per-pair vector of a step is kept by components (density.pair_geometry, the dissipations, the wall
+    factor, shifting, the rebuild's candidates): no (N, K, d) floating array appears in a step or in its
+    reverse-mode gradient (explicit: both adjoints). Reverse mode transposes each slice of a stacked (N, K, d)
+    array into a pad to its full shape, which XLA on this CPU computes as one fusion per component, each
+    repeating the pair's whole cotangent: with the viscosity's pair velocities stacked, the explicit Taylor-Green
+    rollout gradient took 1.4 times as long (README, "Gradient cost and memory"). Lowered only, not compiled."""
+    setup = scenes.build(dataclasses.replace(scenes.preset(name), dx=0.1, **changes), dtype=jnp.float64,
+                         method=method)
+    search = setup.neighbor_search()
+    nbrs = search.allocate(setup.state.position)
+    n, k, d = setup.state.position.shape[0], nbrs.idx.shape[1], setup.state.position.shape[1]
+    dt = jnp.asarray(setup.dt)
+    adjoints = ("autodiff", "symmetric") if method == "wcsph" else (None,)
+    for adjoint in adjoints:
+        init, step = (driver.make_step(method, search, adjoint=adjoint) if adjoint
+                      else driver.make_step(method, search, setup.scene.projection_options))
+        state = setup.state if init is None else jax.jit(init)(setup.state, nbrs, setup.system, dt)[0]
+
+        def loss(x, v):
+            new, _, _ = step(dataclasses.replace(state, position=x, velocity=v), nbrs, setup.system, dt)
+            return jnp.sum(new.velocity ** 2) + jnp.sum(new.position ** 2)
+
+        text = jax.jit(jax.value_and_grad(loss, argnums=(0, 1))).lower(state.position, state.velocity).as_text()
+        assert f"tensor<{n}x{k}xf64>" in text  # the pairs' own (N, K) arrays: the pattern below would see them
+        assert f"tensor<{n}x{k}x{d}xf64>" not in text, (name, method, adjoint)

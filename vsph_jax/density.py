@@ -28,7 +28,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .kernels import Kernel, safe_norm
+from .kernels import Kernel, dot_components, norm_of_components
 from .neighbors import Pairs, Space
 
 __all__ = ["PairGeometry", "pair_geometry", "support_pairs", "summation_density", "density_rate", "DensityJacobian",
@@ -36,10 +36,11 @@ __all__ = ["PairGeometry", "pair_geometry", "support_pairs", "summation_density"
 
 
 class PairGeometry(eqx.Module):
-    """Per-pair displacement x_i - x_j, distance and support mask (and the positions they came from)."""
+    """Per-pair displacement x_i - x_j (a tuple of its d components, each shaped like the pairs), distance and
+    support mask (and the positions they came from)."""
 
     pairs: Pairs
-    dx: jax.Array
+    dx: tuple
     r: jax.Array
     mask: jax.Array
     position: jax.Array
@@ -49,15 +50,20 @@ def pair_geometry(position: jax.Array, pairs: Pairs, space: Space, kernel: Kerne
     """The pairs' displacements, distances and support mask at ``position``.
 
     The displacement is built axis by axis from gathers of scalars (one coordinate column at a time, as
-    :func:`support_pairs` does) and stacked, rather than by gathering the (N, d) rows: the same values, and
+    :func:`support_pairs` does), rather than by gathering the (N, d) rows: the same values, and
     reverse-mode autodiff (the explicit force, gradients through rollouts) transposes scalar gathers. Measured
     2026-12-18 (one process, 15 rounds in turn, 10-step chunks of the dam break from rest, float32, paired
     ratios against the row gathers): WCSPH 1.01 at 1,058 particles and 0.86 at 12,443, the projection 1.00
     and 0.94; the explicit Taylor-Green rollout of ``bench_gradient.py`` (20 x 20, float64, 100 steps) 0.75
-    and 0.82 of its forward time in two pairs of processes."""
-    dx = jnp.stack([space.axis_displacement(pairs.of_i(position[:, c]), pairs.of_j(position[:, c]), c)
-                    for c in range(position.shape[-1])], axis=-1)
-    r = safe_norm(dx)
+    and 0.82 of its forward time in two pairs of processes.
+
+    The components stay a tuple, not a stacked (..., d) array: every user takes them one at a time, and
+    reverse mode transposes each slice of a stacked array into a pad to its full shape, which XLA on this CPU
+    computes as one fusion per component, each repeating the pair's whole cotangent (see README, "Gradient cost
+    and memory", 2026-12-23)."""
+    dx = tuple(space.axis_displacement(pairs.of_i(position[:, c]), pairs.of_j(position[:, c]), c)
+               for c in range(position.shape[-1]))
+    r = norm_of_components(dx)
     mask = pairs.valid & (r < kernel.support * h)
     return PairGeometry(pairs=pairs, dx=dx, r=r, mask=mask, position=position)
 
@@ -125,8 +131,8 @@ class DensityJacobian(eqx.Module):
     *symmetric* pair list (pair (b, k) is listed whenever (k, b) is, with the same mask: jax-md's
     dense and sparse formats, one cutoff for all particles). Both products are then gathers and
     row sums (:meth:`Pairs.dot_j`, :meth:`Pairs.scale_j`); ``jax.vjp`` of the density would
-    transpose the gathers into scatters. The blocks are stored *component-major*, shape (d, ...pairs)
-    (dense: (d, N, K)), so each product gathers scalars and sums rows over the minor axis: on this
+    transpose the gathers into scatters. The blocks are stored *component-major*, a tuple of d per-pair
+    arrays (dense: each (N, K)), so each product gathers scalars and sums rows over the minor axis: on this
     project's CPU twice as fast as pair-major (..., d) blocks (:meth:`Pairs.dot_j`). Measured at
     SPlisHSPlasH's dam break (6,519 particles, dense list, float32, 20 applications in a scan), with
     pair-major blocks: G w 0.34 ms and G^T u 0.53 ms, against 1.8 and 1.6 ms for ``jax.linearize``
@@ -137,8 +143,8 @@ class DensityJacobian(eqx.Module):
     :func:`~vsph_jax.lagrangian.constraint_density`, have zero blocks).
     """
 
-    block: jax.Array    # g_ab = m_b grad W(x_a - x_b), zero for masked pairs; component-major (d, ...pairs)
-    row_sum: jax.Array  # s_a = sum_b g_ab, component-major (d, N)
+    block: tuple    # g_ab = m_b grad W(x_a - x_b), zero for masked pairs; its d components, each shaped like the pairs
+    row_sum: tuple  # s_a = sum_b g_ab, its d components, each (N,)
     mass: jax.Array     # m per particle
     pairs: Pairs
 
@@ -171,12 +177,9 @@ class DensityJacobian(eqx.Module):
         return _norm2(self.row_sum)
 
 
-def _norm2(components: jax.Array) -> jax.Array:
-    """Squared norm of a component-major array (d, ...): the components added (see :func:`~vsph_jax.kernels.dot`)."""
-    out = components[0] ** 2
-    for c in range(1, components.shape[0]):
-        out = out + components[c] ** 2
-    return out
+def _norm2(components) -> jax.Array:
+    """Squared norm of a vector given by its components: the components added (see :func:`~vsph_jax.kernels.dot`)."""
+    return dot_components(components, components)
 
 
 def density_jacobian(geom: PairGeometry, mass, kernel: Kernel, h, live=None) -> DensityJacobian:
@@ -185,6 +188,6 @@ def density_jacobian(geom: PairGeometry, mass, kernel: Kernel, h, live=None) -> 
     mask = geom.mask if live is None else geom.mask & live
     # m_b W'(r)/r per pair, then one component of x_a - x_b at a time (component-major, no transpose)
     radial = jnp.where(mask, pairs.of_j(mass) * kernel.dw_dr_over_r(geom.r, h), 0.0)
-    block = jnp.stack([radial * geom.dx[..., c] for c in range(geom.dx.shape[-1])], axis=0)
-    row_sum = jnp.stack([pairs.sum_over_j(b) for b in block], axis=0)
+    block = tuple(radial * d for d in geom.dx)  # a tuple, not stacked: see pair_geometry
+    row_sum = tuple(pairs.sum_over_j(b) for b in block)
     return DensityJacobian(block=block, row_sum=row_sum, mass=mass, pairs=pairs)

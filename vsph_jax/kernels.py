@@ -22,7 +22,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-__all__ = ["Kernel", "CubicSpline", "WendlandC2", "safe_norm", "dot"]
+__all__ = ["Kernel", "CubicSpline", "WendlandC2", "safe_norm", "dot", "dot_components", "norm_of_components"]
 
 
 def dot(a: jax.Array, b: jax.Array) -> jax.Array:
@@ -30,13 +30,11 @@ def dot(a: jax.Array, b: jax.Array) -> jax.Array:
 
     XLA on this project's CPU reduces a minor axis of length 2 or 3 (``jnp.sum(..., axis=-1)``) an
     order of magnitude slower than it adds the components: on (6519, 180, 2) float32 arrays
-    ``jnp.sum(x * x, -1)`` took 13 ms, ``x[..., 0]**2 + x[..., 1]**2`` 0.66 ms. Per-pair arrays
-    (N, K, d) therefore use this instead of the reduction.
+    ``jnp.sum(x * x, -1)`` took 13 ms, ``x[..., 0]**2 + x[..., 1]**2`` 0.66 ms. Per-particle vectors (N, d)
+    use this instead of the reduction; per-pair vectors are kept as their components, never stacked
+    (:func:`dot_components`; see :func:`vsph_jax.density.pair_geometry` for why).
     """
-    out = a[..., 0] * b[..., 0]
-    for i in range(1, a.shape[-1]):
-        out = out + a[..., i] * b[..., i]
-    return out
+    return dot_components([a[..., i] for i in range(a.shape[-1])], [b[..., i] for i in range(b.shape[-1])])
 
 
 def safe_norm(x: jax.Array) -> jax.Array:
@@ -45,7 +43,20 @@ def safe_norm(x: jax.Array) -> jax.Array:
     The double-``where`` trick: the square root is never evaluated at zero, so
     reverse-mode autodiff does not produce ``0 * inf = NaN``.
     """
-    r2 = dot(x, x)
+    return norm_of_components([x[..., i] for i in range(x.shape[-1])])
+
+
+def dot_components(a, b) -> jax.Array:
+    """Sum of ``a[i] * b[i]`` over vectors given by their components (sequences of equal-shaped arrays)."""
+    out = a[0] * b[0]
+    for i in range(1, len(a)):
+        out = out + a[i] * b[i]
+    return out
+
+
+def norm_of_components(components) -> jax.Array:
+    """:func:`safe_norm` of a vector given by its components (a sequence of equal-shaped arrays)."""
+    r2 = dot_components(components, components)
     positive = r2 > 0
     safe_r2 = jnp.where(positive, r2, jnp.ones_like(r2))
     return jnp.where(positive, jnp.sqrt(safe_r2), jnp.zeros_like(r2))

@@ -61,7 +61,7 @@ import jax
 import jax.numpy as jnp
 
 from .density import PairGeometry, density_from_geometry, pair_geometry
-from .kernels import Kernel, dot
+from .kernels import Kernel, dot, dot_components
 from .neighbors import Pairs, Space
 from .particles import Particles
 
@@ -167,7 +167,8 @@ class Dissipation(eqx.Module):
 
 def _pair_terms(geom: PairGeometry, velocity, particles: Particles, model: "Model"):
     pairs = geom.pairs
-    v_ab = pairs.of_i(velocity) - pairs.of_j(velocity)
+    # v_a - v_b by components (a tuple, as the geometry's displacement: see density.pair_geometry)
+    v_ab = tuple(pairs.of_i(velocity[:, c]) - pairs.of_j(velocity[:, c]) for c in range(velocity.shape[-1]))
     dwdr = model.kernel.dw_dr(geom.r, model.h)
     m_i, m_j = pairs.of_i(particles.mass), pairs.of_j(particles.mass)
     fluid = particles.fluid
@@ -220,18 +221,17 @@ class MorrisViscosity(Dissipation):
         """
         pairs = geom.pairs
         lower, upper = self.wall_box
-        x_i, x_j = pairs.of_i(geom.position), pairs.of_j(geom.position)
-        x_f = jnp.where(fi[..., None], x_i, x_j)  # the fluid particle of a mixed pair
-        x_w = jnp.where(fi[..., None], x_j, x_i)
-        shape = (1,) * (x_f.ndim - 1) + (x_f.shape[-1],)
-        lo = jnp.asarray(lower, x_f.dtype).reshape(shape)
-        hi = jnp.asarray(upper, x_f.dtype).reshape(shape)
-        p = jnp.clip(x_w, lo, hi)
-        out = x_w - p
-        d_w2 = dot(out, out)
+        position = geom.position
+        p, out, x_f = [], [], []
+        for c in range(position.shape[-1]):  # by components, as the geometry (see density.pair_geometry)
+            x_i, x_j = pairs.of_i(position[:, c]), pairs.of_j(position[:, c])
+            x_f.append(jnp.where(fi, x_i, x_j))  # the fluid particle of a mixed pair
+            x_w = jnp.where(fi, x_j, x_i)
+            p.append(jnp.clip(x_w, jnp.asarray(lower[c], x_w.dtype), jnp.asarray(upper[c], x_w.dtype)))
+            out.append(x_w - p[c])
+        d_w2 = dot_components(out, out)
         d_w = jnp.sqrt(jnp.where(d_w2 > 0, d_w2, 1.0))
-        n = out / d_w[..., None]
-        d_f = dot(p - x_f, n)
+        d_f = dot_components([pc - fc for pc, fc in zip(p, x_f)], [oc / d_w for oc in out])
         ratio = jnp.where(d_w2 > 0, d_w, 0.0) / jnp.where(d_f > 0, d_f, 1.0)
         beta = jnp.where(d_f > 0, jnp.minimum(self.beta_max, 1.0 + ratio), self.beta_max)
         return jnp.where(fi != fj, beta, 1.0)
@@ -246,7 +246,7 @@ class MorrisViscosity(Dissipation):
         if self.no_slip and self.wall_box is not None:
             c_wall = self.wall_factor(geom, fi, fj)
         c = mm * self.viscosity * (rho_i + rho_j) / (rho_i * rho_j) * (-geom.r * dwdr) / (geom.r**2 + eta2) * c_wall
-        return 0.25 * jnp.sum(jnp.where(active, c * dot(v_ab, v_ab), 0.0))
+        return 0.25 * jnp.sum(jnp.where(active, c * dot_components(v_ab, v_ab), 0.0))
 
 
 class ArtificialViscosity(Dissipation):
@@ -269,7 +269,7 @@ class ArtificialViscosity(Dissipation):
         active = geom.mask & (fi | fj)
         safe_r = jnp.where(geom.r > 0, geom.r, 1.0)
         c = mm * self.alpha * self.sound_speed * model.h / rho_bar * (-dwdr / safe_r) / (geom.r**2 + eta2)
-        vx = jnp.minimum(dot(v_ab, geom.dx), 0.0)
+        vx = jnp.minimum(dot_components(v_ab, geom.dx), 0.0)
         return 0.25 * jnp.sum(jnp.where(active & (geom.r > 0), c * vx**2, 0.0))
 
 

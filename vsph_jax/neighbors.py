@@ -284,9 +284,10 @@ class Pairs(eqx.Module):
             return jnp.sum(values, axis=1)
         return jax.ops.segment_sum(values, self.i, num_segments=self.n)
 
-    def dot_j(self, block: jax.Array, a) -> jax.Array:
-        """sum_j block_ij . a_j for *component-major* per-pair vectors ``block`` (d, ...pairs) and a
-        per-particle vector field given by its d components ``a`` (a sequence of (N,) arrays).
+    def dot_j(self, block, a) -> jax.Array:
+        """sum_j block_ij . a_j for *component-major* per-pair vectors ``block`` (a sequence of d per-pair
+        arrays, or one (d, ...pairs) array) and a per-particle vector field given by its d components ``a``
+        (a sequence of (N,) arrays).
 
         Component-major, so that every product is a gather of scalars, a multiply and a row sum over
         the pairs' last axis (dense: the slots). XLA on this CPU runs that form about two times faster
@@ -296,15 +297,15 @@ class Pairs(eqx.Module):
         loop: 2.2 ms per application with components throughout, 4.0-4.4 ms with pair-major blocks or
         with the (N, d) columns gathered)."""
         terms = block[0] * self.of_j(a[0])
-        for c in range(1, block.shape[0]):
+        for c in range(1, len(block)):
             terms = terms + block[c] * self.of_j(a[c])
         return self.sum_over_j(terms)
 
-    def scale_j(self, block: jax.Array, u: jax.Array) -> tuple:
-        """sum_j block_ij u_j for component-major ``block`` (d, ...pairs) (see :meth:`dot_j`) and
+    def scale_j(self, block, u: jax.Array) -> tuple:
+        """sum_j block_ij u_j for component-major ``block`` (see :meth:`dot_j`) and
         per-particle ``u`` (N,): its d components, each (N,)."""
         uj = self.of_j(u)
-        return tuple(self.sum_over_j(block[c] * uj) for c in range(block.shape[0]))
+        return tuple(self.sum_over_j(block[c] * uj) for c in range(len(block)))
 
 
     def compact(self, keep: jax.Array, capacity: int) -> tuple["Pairs", jax.Array]:
@@ -565,10 +566,14 @@ class NeighborSearch(eqx.Module):
         hash_mult = np.cumprod([1] + [buf_shape[dim - i] for i in range(1, dim)])
         cell_1d = jnp.sum(cell * jnp.asarray(hash_mult, jnp.int32).reshape(1, 1, dim), axis=2).reshape(-1)
         ids = cl.id_buffer.reshape((-1, cap))[cell_1d].reshape(n, -1)
-        other = cl.position_buffer.reshape((-1, cap, dim))[cell_1d].reshape(n, -1, dim)
-        d = self.space.displacement_fn(internal[:, None, :], other)
+        # the candidates' coordinates axis by axis (gathers of scalars, no (N, K, d) array: see density.pair_geometry)
+        buffer = cl.position_buffer.reshape((-1, cap, dim))
+        r2 = 0.0
+        for axis in range(dim):
+            other = buffer[:, :, axis][cell_1d].reshape(n, -1)
+            r2 = r2 + self.space.axis_displacement(internal[:, axis][:, None], other, axis) ** 2
         r = self.cutoff + self.skin
-        return ids, (dot(d, d) < r * r) & (ids < n) & (ids != jnp.arange(n, dtype=ids.dtype)[:, None])
+        return ids, (r2 < r * r) & (ids < n) & (ids != jnp.arange(n, dtype=ids.dtype)[:, None])
 
     def _rebuild_dense(self, internal: jax.Array, nbrs: NeighborList) -> NeighborList:
         """jax-md's dense rebuild with its cell list, computing each candidate's distance once.

@@ -58,7 +58,7 @@ import jax
 import jax.numpy as jnp
 
 from .density import pair_geometry
-from .kernels import dot
+from .kernels import dot, dot_components
 
 __all__ = ["ParticleShifting", "SCALES"]
 
@@ -94,11 +94,13 @@ class ParticleShifting(eqx.Module):
             raise ValueError(f"ParticleShifting.speed={self.speed!r}; expected a number > 0")
 
     def _kernel_terms(self, position, rho, system, pairs):
-        """grad_a W_ab (masked) and V_b per pair: shared by the shift and the velocity correction."""
+        """grad_a W_ab (masked; its d components, each shaped like the pairs, as the geometry's displacement: see
+        :func:`~vsph_jax.density.pair_geometry`) and V_b per pair: shared by the shift and the velocity correction."""
         model = system.model
         geom = pair_geometry(position, pairs, system.space, model.kernel, model.h)
-        grad_w = jnp.where(geom.mask[..., None], model.kernel.gradient(geom.dx, model.h), 0.0)
-        vol_j = pairs.of_j(system.particles.mass / rho)[..., None]
+        radial = model.kernel.dw_dr_over_r(geom.r, model.h)
+        grad_w = tuple(jnp.where(geom.mask, radial * d, 0.0) for d in geom.dx)
+        vol_j = pairs.of_j(system.particles.mass / rho)
         return grad_w, vol_j
 
     def diffusivity(self, system, dt) -> jax.Array:
@@ -115,7 +117,7 @@ class ParticleShifting(eqx.Module):
         A h^2, the ``"step"`` scale)."""
         model = system.model
         grad_w, vol_j = self._kernel_terms(position, rho, system, pairs) if terms is None else terms
-        grad_c = pairs.sum_over_j(vol_j * grad_w)
+        grad_c = jnp.stack([pairs.sum_over_j(vol_j * g) for g in grad_w], axis=-1)
         d = self.coefficient * model.h**2 if diffusivity is None else diffusivity
         dr = -d * grad_c
         cap = self.max_fraction * model.h
@@ -129,7 +131,8 @@ class ParticleShifting(eqx.Module):
         terms = self._kernel_terms(position, rho, system, pairs)
         grad_w, vol_j = terms
         dr = self.displacement(position, rho, system, pairs, terms, self.diffusivity(system, dt))
-        dv = pairs.of_j(velocity) - pairs.of_i(velocity)
-        dr_dot_grad = dot(pairs.of_i(dr), grad_w)[..., None]
-        velocity = velocity + pairs.sum_over_j(vol_j * dv * dr_dot_grad)
+        dr_dot_grad = dot_components([pairs.of_i(dr[:, c]) for c in range(dr.shape[-1])], grad_w)
+        velocity = velocity + jnp.stack(
+            [pairs.sum_over_j(vol_j * (pairs.of_j(velocity[:, c]) - pairs.of_i(velocity[:, c])) * dr_dot_grad)
+             for c in range(velocity.shape[-1])], axis=-1)
         return system.space.shift(position, dr), velocity
