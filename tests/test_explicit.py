@@ -125,21 +125,28 @@ def test_hydrostatic_tank_settles():
     ("taylor_green", "wcsph", {"shifting": 0.1}),        # Morris viscosity, shifting, periodic
     ("cavity_re100", "wcsph", {}),                       # no-slip walls (the wall factor), a moving lid
     ("dam_break", "wcsph", {}),                          # artificial viscosity, open tank
-    ("taylor_green", "isph", {"shifting": 0.1, "projection": "standard"}),
+    ("taylor_green", "isph", {"shifting": 0.1, "projection": "standard"}),  # the density Jacobian's blocks
     ("cavity_re100", "isph", {}),
 ])
 def test_pair_sums_hold_no_pair_major_vectors(name, method, changes):
-    """Every per-pair vector of a step is kept by components (density.pair_geometry, the dissipations, the wall
-    factor, shifting, the rebuild's candidates): no (N, K, d) floating array appears in a step or in its
-    reverse-mode gradient (explicit: both adjoints). Reverse mode transposes each slice of a stacked (N, K, d)
-    array into a pad to its full shape, which XLA on this CPU computes as one fusion per component, each
-    repeating the pair's whole cotangent: with the viscosity's pair velocities stacked, the explicit Taylor-Green
-    rollout gradient took 1.4 times as long (README, "Gradient cost and memory"). Lowered only, not compiled."""
-    setup = scenes.build(dataclasses.replace(scenes.preset(name), dx=0.1, **changes), dtype=jnp.float64,
+    """Every per-pair vector of a step is kept by components (density.pair_geometry, the density Jacobian's blocks,
+    the dissipations, the wall factor, shifting, the rebuild's candidates): no 3-D floating array of N rows and d
+    components, (N, width, d) or (d, N, width) for any width (the list's slots, the projection's support capacity,
+    the rebuild's candidates), appears in a step or in its reverse-mode gradient (explicit: both adjoints).
+    Reverse mode transposes each slice of a stacked array into a pad to its full shape, which XLA on this CPU
+    computes as one fusion per component, each repeating the pair's whole cotangent: with the viscosity's pair
+    velocities stacked, the explicit Taylor-Green rollout gradient took 1.4 times as long (README, "Gradient cost
+    and memory"). Lowered only, not compiled. 16 per side: jax-md's own list (a box too small for a cell list)
+    builds (N, N, d) arrays of its own."""
+    import re
+
+    setup = scenes.build(dataclasses.replace(scenes.preset(name), dx=1 / 16, **changes), dtype=jnp.float64,
                          method=method)
     search = setup.neighbor_search()
+    assert search.cell_list
     nbrs = search.allocate(setup.state.position)
-    n, k, d = setup.state.position.shape[0], nbrs.idx.shape[1], setup.state.position.shape[1]
+    n, d = setup.state.position.shape
+    stacked = re.compile(rf"tensor<(?:{n}x\d+x{d}|{d}x{n}x\d+)xf(?:32|64)>")
     dt = jnp.asarray(setup.dt)
     adjoints = ("autodiff", "symmetric") if method == "wcsph" else (None,)
     for adjoint in adjoints:
@@ -152,5 +159,5 @@ def test_pair_sums_hold_no_pair_major_vectors(name, method, changes):
             return jnp.sum(new.velocity ** 2) + jnp.sum(new.position ** 2)
 
         text = jax.jit(jax.value_and_grad(loss, argnums=(0, 1))).lower(state.position, state.velocity).as_text()
-        assert f"tensor<{n}x{k}xf64>" in text  # the pairs' own (N, K) arrays: the pattern below would see them
-        assert f"tensor<{n}x{k}x{d}xf64>" not in text, (name, method, adjoint)
+        assert f"tensor<{n}x{nbrs.idx.shape[1]}xf64>" in text  # the pairs' own arrays: the syntax the pattern reads
+        assert not stacked.findall(text), (name, method, adjoint, sorted(set(stacked.findall(text))))

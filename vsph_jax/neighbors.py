@@ -257,10 +257,12 @@ class Pairs(eqx.Module):
     def of_i(self, a: jax.Array) -> jax.Array:
         """Per-pair values of a per-particle array at the first index.
 
-        Dense, for vectors (N, d): an outer product with ones, whose transpose (what reverse-mode
-        autodiff sums the pairs' cotangents with) is a contraction over the slots; a broadcast's
-        transpose is a reduction over the middle axis of (N, K, d), which XLA runs several times
-        slower on this CPU (see :meth:`sum_over_j`)."""
+        The solvers call it with scalars per particle only: per-pair vectors are kept by components, never as
+        (N, K, d) arrays (see :func:`vsph_jax.density.pair_geometry`). Dense, for vectors (N, d) (kept for
+        callers of the API): an outer product with ones, whose transpose (what reverse-mode autodiff sums
+        the pairs' cotangents with) is a contraction over the slots; a broadcast's transpose is a reduction
+        over the middle axis of (N, K, d), which XLA runs several times slower on this CPU (see
+        :meth:`sum_over_j`)."""
         if self.dense:
             if a.ndim == 2 and jnp.issubdtype(a.dtype, jnp.floating):
                 return jnp.einsum("nd,k->nkd", a, jnp.ones(self.j.shape[1], a.dtype), precision=_EXACT)
@@ -274,7 +276,8 @@ class Pairs(eqx.Module):
     def sum_over_j(self, values: jax.Array) -> jax.Array:
         """Sum per-pair values onto the first particle of each pair (invalid pairs must be zeroed).
 
-        Dense, per-pair vectors (N, K, d): a contraction with ones over the slots. XLA on this CPU
+        Dense, per-pair vectors (N, K, d) (the solvers pass components, one (N, K) array at a time, summed over
+        the minor axis): a contraction with ones over the slots. XLA on this CPU
         runs ``jnp.sum(values, axis=1)`` of a computed (N, K, 2) array several times slower (SPlisHSPlasH's
         dam break, 6,519 x 45 x 2, float32, slow day: ``sum(s[..., None] * g, 1)`` 5.2-6.7 ms,
         ``einsum("nk,nkd->nd", s, g)`` 0.7-0.8 ms, the contraction of the product with ones 0.5-0.8 ms)."""
