@@ -12,6 +12,14 @@ the SPH values taken by Shepard interpolation :math:`\\phi(p) = \\sum_b V_b \\ph
 divided by the lid speed. Steadiness is reported as the change of the centreline profiles over
 the last ``--window`` seconds.
 
+The same errors of the profiles averaged over that window (``--samples`` frames in it, the last one at
+t_end): ``linf_u_mean_over_lid``, ``linf_v_mean_over_lid``. Measured 2026-12-23 (README, Validation):
+the flow at t = 10 s still fluctuates by several per cent of U, and the projection's cavity amplifies a
+round-off difference to O(U) in the velocities within about 100 steps, so the last frame's errors are one
+sample of that fluctuation (u 2.3-5.5 % over four runs that differed only in round-off); the window's mean
+is less so. Frames come at window / samples; the step is the frame interval over a whole number of steps, so
+``--samples`` sets dt slightly (the projection's Re = 100 record: 3,100 steps with 10 samples, 3,080 with frames every 1 s).
+
 One command per run: ``vsph run cavity_re100 --method wcsph``. Writes
 ``examples/results/validate_cavity_<scene>_<method>.json`` and ``.png``; ``--small`` runs a
 coarse box for a short time (for the test suite; no tolerance then).
@@ -55,7 +63,9 @@ def main(argv=None):
     ap.add_argument("--method", default="wcsph", choices=("wcsph", "isph"))
     ap.add_argument("--dx", type=float, default=None, help="spacing (scene default 1/50)")
     ap.add_argument("--t-end", type=float, default=None, help="s (scene default)")
-    ap.add_argument("--window", type=float, default=1.0, help="s over which steadiness is measured")
+    ap.add_argument("--window", type=float, default=1.0, help="s over which steadiness is measured and the "
+                    "profiles are averaged")
+    ap.add_argument("--samples", type=int, default=10, help="frames in the window for its mean profiles")
     ap.add_argument("--dtype", default="float32", choices=("float32", "float64"))
     ap.add_argument("--tolerance", type=float, default=None, help="exit 1 if the L-inf error / U exceeds it")
     ap.add_argument("--small", action="store_true", help="dx = 1/20 to t = 0.5 s")
@@ -77,14 +87,15 @@ def main(argv=None):
     base = scenes.preset(args.scene)
     dx = args.dx if args.dx is not None else (1 / 20 if args.small else base.dx)
     t_end = args.t_end if args.t_end is not None else (0.5 if args.small else base.t_end)
-    if not dx > 0 or not t_end > 0 or not args.window > 0:
-        ap.error(f"--dx {dx}, --t-end {t_end}, --window {args.window}: expected positive numbers")
+    if not dx > 0 or not t_end > 0 or not args.window > 0 or not args.samples >= 1:
+        ap.error(f"--dx {dx}, --t-end {t_end}, --window {args.window}, --samples {args.samples}: expected positive "
+                 "numbers")
     window = min(args.window, t_end)
     try:
         overrides = scenes.parse_overrides(args.set)
     except ValueError as err:
         ap.error(str(err))
-    overrides.update({"dx": str(dx), "t_end": str(t_end), "frame_interval": str(window)})
+    overrides.update({"dx": str(dx), "t_end": str(t_end), "frame_interval": str(window / args.samples)})
     scene = scenes.apply_overrides(base, overrides)
     setup = scenes.build(scene, dtype=getattr(jnp, args.dtype), method=args.method)
     model = setup.system.model
@@ -110,16 +121,25 @@ def main(argv=None):
     inner_v = (v_ghia[:, 0] > 0) & (v_ghia[:, 0] < 1)
     err_u = float(np.max(np.abs(u - u_ghia[:, 1])[inner_u]) / lid)
     err_v = float(np.max(np.abs(v - v_ghia[:, 1])[inner_v]) / lid)
+    in_window = [f for f in frames if f[0] > t - window * (1 + 1e-6)]  # the last ``samples`` frames
+    u_mean = np.mean([f[1] for f in in_window], axis=0)
+    v_mean = np.mean([f[2] for f in in_window], axis=0)
+    err_u_mean = float(np.max(np.abs(u_mean - u_ghia[:, 1])[inner_u]) / lid)
+    err_v_mean = float(np.max(np.abs(v_mean - v_ghia[:, 1])[inner_v]) / lid)
     change = None
-    if len(frames) >= 2:
-        _, u0, v0 = frames[-2]
+    start = [f for f in frames if f[0] <= t - window * (1 - 1e-6)]  # the frame a window before the last
+    if start:
+        _, u0, v0 = start[-1]
         change = float(max(np.max(np.abs(u - u0)), np.max(np.abs(v - v0))) / lid)
     report = {"scene": args.scene, "method": args.method, "overrides": args.set, "dtype": args.dtype, "dx": dx, "t_end": t_end,
               "particles": setup.n_fluid, "steps": result.summary["steps"], "dt": result.summary["dt"],
               "wall_time_s": wall, "linf_u_over_lid": err_u, "linf_v_over_lid": err_v,
               "profile_change_over_window": change, "window_s": window,
-              "u": {"y": u_ghia[:, 0].tolist(), "sph": u.tolist(), "ghia": u_ghia[:, 1].tolist()},
-              "v": {"x": v_ghia[:, 0].tolist(), "sph": v.tolist(), "ghia": v_ghia[:, 1].tolist()}}
+              "linf_u_mean_over_lid": err_u_mean, "linf_v_mean_over_lid": err_v_mean, "window_samples": len(in_window),
+              "u": {"y": u_ghia[:, 0].tolist(), "sph": u.tolist(), "sph_window_mean": u_mean.tolist(),
+                    "ghia": u_ghia[:, 1].tolist()},
+              "v": {"x": v_ghia[:, 0].tolist(), "sph": v.tolist(), "sph_window_mean": v_mean.tolist(),
+                    "ghia": v_ghia[:, 1].tolist()}}
     args.out.mkdir(parents=True, exist_ok=True)
     form = f"_{scene.projection}" if args.method == "isph" else ""
     stem = args.out / f"validate_cavity_{args.scene}_{args.method}{form}"
@@ -131,16 +151,20 @@ def main(argv=None):
 
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 4))
     a1.plot(u, u_ghia[:, 0], "-", label=f"vsph_jax {args.method} (t = {t:.1f} s)")
+    a1.plot(u_mean, u_ghia[:, 0], "--", label=f"mean of the last {window:g} s")
     a1.plot(u_ghia[:, 1], u_ghia[:, 0], "ks", mfc="none", label="Ghia et al. 1982")
     a1.set(xlabel="u", ylabel="y", title="u on x = 0.5")
     a2.plot(v_ghia[:, 0], v, "-", label=f"vsph_jax {args.method}")
+    a2.plot(v_ghia[:, 0], v_mean, "--", label=f"mean of the last {window:g} s")
     a2.plot(v_ghia[:, 0], v_ghia[:, 1], "ks", mfc="none", label="Ghia et al. 1982")
     a2.set(xlabel="x", ylabel="v", title="v on y = 0.5")
     a1.legend(fontsize=8)
-    fig.suptitle(f"{args.scene}, {setup.n_fluid} particles: L-inf/U = {err_u:.3f} (u), {err_v:.3f} (v)")
+    fig.suptitle(f"{args.scene}, {setup.n_fluid} particles: L-inf/U = {err_u:.3f} (u), {err_v:.3f} (v); "
+                 f"window mean {err_u_mean:.3f}, {err_v_mean:.3f}", fontsize=10)
     fig.tight_layout()
     fig.savefig(f"{stem}.png", dpi=120)
-    print(f"t = {t:.2f} s: L-inf error / U: u {err_u:.4f}, v {err_v:.4f}; change over the last {window} s: {change}; "
+    print(f"t = {t:.2f} s: L-inf error / U: u {err_u:.4f}, v {err_v:.4f} (mean of the last {window} s: u "
+          f"{err_u_mean:.4f}, v {err_v_mean:.4f}); change over the last {window} s: {change}; "
           f"{result.summary['steps']} steps in {wall:.1f} s; wrote {stem}.json and .png")
     if args.tolerance is not None and max(err_u, err_v) > args.tolerance:
         return 1

@@ -42,8 +42,14 @@ def test_dam_break_small_front(tmp_path):
 def test_cavity_small_runs(tmp_path):
     assert _script("validate_cavity").main(["--small", "--out", str(tmp_path)]) == 0
     report = json.loads((tmp_path / "validate_cavity_cavity_re100_wcsph.json").read_text())
-    assert len(report["u"]["sph"]) == len(report["u"]["ghia"])
+    assert len(report["u"]["sph"]) == len(report["u"]["ghia"]) == len(report["u"]["sph_window_mean"])
     assert all(abs(u) <= 1.5 for u in report["u"]["sph"])  # bounded by the lid speed (with margin)
+    # the window's mean profiles: its 10 frames (the last at t_end), and an error that the mean's own profile gives
+    assert report["window_samples"] == 10 and report["window_s"] == report["t_end"]
+    assert 0 < report["linf_u_mean_over_lid"] != report["linf_u_over_lid"]
+    inner = [0 < y < 1 for y in report["u"]["y"]]
+    mean_err = max(abs(a - b) for a, b, keep in zip(report["u"]["sph_window_mean"], report["u"]["ghia"], inner) if keep)
+    assert report["linf_u_mean_over_lid"] == pytest.approx(mean_err, rel=1e-12)
 
 
 def test_cavity_small_runs_with_the_projection_standard_form(tmp_path):
