@@ -16,7 +16,7 @@ The same errors of the profiles averaged over that window (``--samples`` frames 
 t_end): ``linf_u_mean_over_lid``, ``linf_v_mean_over_lid``. Measured 2026-12-23 (README, Validation):
 the flow at t = 10 s still fluctuates by several per cent of U, and the projection's cavity amplifies a
 round-off difference to O(U) in the velocities within about 100 steps, so the last frame's errors are one
-sample of that fluctuation (u 2.3-5.5 % over four runs that differed only in round-off); the window's mean
+sample of that fluctuation (u 1.3-5.5 % over twelve runs that differed only in round-off); the window's mean
 is less so. Frames come at window / samples; the step is the frame interval over a whole number of steps, so
 ``--samples`` sets dt slightly (the projection's Re = 100 record: 3,100 steps with 10 samples, 3,080 with frames every 1 s).
 
@@ -121,15 +121,14 @@ def main(argv=None):
     inner_v = (v_ghia[:, 0] > 0) & (v_ghia[:, 0] < 1)
     err_u = float(np.max(np.abs(u - u_ghia[:, 1])[inner_u]) / lid)
     err_v = float(np.max(np.abs(v - v_ghia[:, 1])[inner_v]) / lid)
-    in_window = [f for f in frames if f[0] > t - window * (1 + 1e-6)]  # the last ``samples`` frames
+    in_window = frames[-args.samples:]  # frames come every window / samples, the last at t_end
     u_mean = np.mean([f[1] for f in in_window], axis=0)
     v_mean = np.mean([f[2] for f in in_window], axis=0)
     err_u_mean = float(np.max(np.abs(u_mean - u_ghia[:, 1])[inner_u]) / lid)
     err_v_mean = float(np.max(np.abs(v_mean - v_ghia[:, 1])[inner_v]) / lid)
     change = None
-    start = [f for f in frames if f[0] <= t - window * (1 - 1e-6)]  # the frame a window before the last
-    if start:
-        _, u0, v0 = start[-1]
+    if len(frames) > args.samples:  # the frame a window before the last
+        _, u0, v0 = frames[-args.samples - 1]
         change = float(max(np.max(np.abs(u - u0)), np.max(np.abs(v - v0))) / lid)
     report = {"scene": args.scene, "method": args.method, "overrides": args.set, "dtype": args.dtype, "dx": dx, "t_end": t_end,
               "particles": setup.n_fluid, "steps": result.summary["steps"], "dt": result.summary["dt"],
