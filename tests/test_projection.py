@@ -12,8 +12,8 @@ from vsph_jax import driver, scenes
 from vsph_jax.lagrangian import discrete_lagrangian_fractional, pressure_energy
 from vsph_jax.neighbors import make_space, neighbor_search, overflow_reason, pairs_of
 from vsph_jax.particles import FLUID
-from vsph_jax.projection import (ConjugateGradient, DenseSolve, default_solver, fractional_step, pressure_system,
-                                 step_pairs, support_capacity)
+from vsph_jax.projection import (ConjugateGradient, DenseSolve, fractional_step, pressure_system, step_pairs,
+                                 support_capacity)
 
 import reference
 from helpers import perturbed
@@ -271,50 +271,6 @@ def test_unilateral_walls_release_the_pulling_walls(constraint):
     (pull_b, zero_b), (pull_u, zero_u) = found["bilateral"], found["unilateral"]
     assert pull_b < -0.1  # the walls pull when they may
     assert pull_u > -0.02 and zero_u > zero_b + 10  # released: P = 0 on the walls that pulled
-
-
-class _CountingCG(ConjugateGradient):
-    """Jacobi CG that counts its operator applications at run time, per solve call site (in trace order)."""
-
-    def solve(self, operator, rhs, diagonal, n, scale):
-        site = len(_CountingCG.sites)
-        _CountingCG.sites.append(0)
-
-        def counted(v):
-            jax.debug.callback(lambda: _CountingCG.sites.__setitem__(site, _CountingCG.sites[site] + 1))
-            return operator(v)
-
-        return super().solve(counted, rhs, diagonal, n, scale)
-
-
-def test_standard_form_second_solve_starts_from_the_first():
-    """Unilateral walls in the whole-pressure (standard) form: the second solve, for the system with the pulling
-    walls released, starts from the first solve's solution (the released walls at P = 0), not from the last
-    step's pressure again. Falling column, dx = a/10, float32 at its default tolerance, three times the default dt,
-    steps 21-40 (t = 0.31-0.62 s): measured 73 operator applications in the second solves against 180 in the
-    first (the start from the last step's pressure: 176 against 177); every step meets the tolerance and no wall
-    pulls by more than 2 % of the largest pressure afterwards."""
-    scene = scenes.apply_overrides(dataclasses.replace(scenes.preset("dam_break"), dx=0.1), {"projection": "standard"})
-    assert scene.projection_options["wall_contact"] == "unilateral" and not scene.projection_options["incremental"]
-    setup = scenes.build(scene, method="isph")
-    system, dt = setup.system, jnp.asarray(3 * setup.dt, jnp.float32)
-    search = neighbor_search(system.space, setup.cutoff, setup.skin)
-    cg = default_solver(jnp.float32)
-    init, step = fractional_step(search, **(scene.projection_options | {
-        "solver": _CountingCG(tol=cg.tol, regularization=cg.regularization)}))
-    nbrs = search.allocate(setup.state.position)
-    _CountingCG.sites = []
-    state, _ = jax.jit(init)(setup.state, nbrs, system, dt)
-    chunk = driver.chunk_function(step, 20)
-    _CountingCG.sites = []
-    state, nbrs, _ = chunk(state, nbrs, system, dt)  # the falling column's first 20 steps
-    _CountingCG.sites = [0] * len(_CountingCG.sites)  # the same compiled chunk: its sites, counted again
-    state, nbrs, stats = chunk(state, nbrs, system, dt)
-    first, second = _CountingCG.sites  # the step's two solves (one traced step, its second under lax.cond)
-    assert not bool(jnp.any(stats.solver_failed)) and not bool(jnp.any(stats.overflow))
-    assert 0 < second < 0.6 * first, (first, second)
-    p = np.asarray(state.pressure_half)
-    assert p[~np.asarray(system.particles.fluid)].min() > -0.02 * p.max()
 
 
 def test_position_level_dam_break_gets_through_the_far_wall_impact():

@@ -707,9 +707,8 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
                 rhs = rhs + (1.0 + theta) * density_feedback / dt * ps.restrict(ps.weight * err)
             return rhs
 
-        def velocity_increment(ps, rhs, start=None):
-            """The solve of eq. (41) for the constrained set of ``ps``; ``start``: the whole form's starting
-            pressure (default the last step's), on the unknowns ``ps`` constrains."""
+        def velocity_increment(ps, rhs):
+            """The solve of eq. (41) for the constrained set of ``ps``."""
             known, no_dirichlet, solve = solver_for(ps)
             if incremental:
                 rhs = rhs - ps.apply_from(known)
@@ -719,8 +718,7 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
             # The whole pressure: CG starts from the last step's (P^{n-1/2} = that step's dP) by solving for
             # the difference; from zero, float32 CG stalled at 1.01e-3 > tol on the 4,851-particle dam break
             # (the whole hydrostatic pressure each step)
-            start = state.pressure_half if start is None else start
-            y, info = solve(rhs, guess=jnp.where(ps.constrained, start, 0.0))
+            y, info = solve(rhs, guess=jnp.where(ps.constrained, state.pressure_half, 0.0))
             return y + known, info, no_dirichlet
 
         def release_pulling_walls(ps, dp):
@@ -734,32 +732,14 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
             rhs = constraint_rhs()
             dp, info, no_dirichlet = velocity_increment(ps, rhs)
             if wall_contact == "unilateral":
-                # the released walls' system is solved again (release_pulling_walls), with the first one's rhs
-                # (the same vector). Its start: in the whole-pressure (standard, non-incremental) form the first
-                # solve's solution, the released walls at P = 0 (the guess is masked to the reduced set); in the
-                # paper's incremental form dP from zero, as in the first solve. The tolerance is relative to the
-                # whole system's rhs, and in float32 (tol 1e-3) the release leaves a residual near it, so from the
-                # first solution the second solve takes a few iterations where from the last step's pressure it
-                # took as many as the first: SPlisHSPlasH's dam break at `--cfl 0.75` (float32, to t = 1 s) 11.5
-                # operator applications a step against 18.1, the run 0.72-0.875 of the time in five pairs of
-                # processes (median 0.785; at 3 x dt with the halving 0.62-1.15, median 0.785; PySPH's geometry
-                # 0.90-1.08 in four pairs, no gain shown: there its runs redo one chunk more); steps 21-40 of the falling column at dx = a/10 and 3 x dt 73 against 176 in the
-                # second solves (``tests/test_projection.py``); in float64 at tol 1e-6 the release's residual is
-                # far above tol and there is no gain (22 against 22 at step 11, dx = a/10). The fluid beside the
-                # released walls is then solved only to that tolerance: measured on 2026-12-23 with
-                # ``examples/validate_dam_break.py --set projection=standard`` (float32, a/10, a/20, a/30 to
-                # t = 0.7 s) the fronts against Martin & Moyce the same to 0.2 points and the column heights'
-                # mean errors +1.6 / +2.65 / +2.7 % against +1.0 / +3.2 / +4.35 % from the last step's pressure;
-                # the peers' dam breaks (README, Benchmarks) reach t = 1 s with fronts within 0.025 m. Not in the
-                # incremental form, whose dP carries the error the stop leaves near the released walls into
-                # P^{n+1/2} step after step: it failed that validation at a/30 (density 5.02 % at t = 0.445 s,
-                # where the start from zero reaches t = 0.7 s). (On 2026-12-17, older code, the start from the
-                # first solution failed on the peers' geometries in both forms: the paper's at t = 0.25 / 0.36 s
-                # instead of 0.90 / 0.74 s, the standard form at 0.73 s on PySPH's; no longer so.)
+                # the released walls' system is solved again (release_pulling_walls)
                 release, ps_released = release_pulling_walls(ps, dp)
-                start = None if incremental else dp
-                dp, info, no_dirichlet = jax.lax.cond(jnp.any(release),
-                                                      lambda: velocity_increment(ps_released, rhs, start),
+                # the second solve reuses the first one's rhs (the same vector) but not its solution as a
+                # start: from it CG stopped at once (the global residual already met tol, the fluid next to the
+                # released walls was not solved again) and on SPlisHSPlasH's dam break (6,519 particles, float32,
+                # 2026-12-17) the paper's form then failed at t = 0.25 s instead of 0.90 s; on PySPH's the paper's
+                # form at 0.36 s instead of 0.74 s and the standard form at 0.73 s instead of reaching t = 1 s
+                dp, info, no_dirichlet = jax.lax.cond(jnp.any(release), lambda: velocity_increment(ps_released, rhs),
                                                       lambda: (dp, info, no_dirichlet))
         else:
             known, no_dirichlet, solve = solver_for(ps)
