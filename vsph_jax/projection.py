@@ -738,7 +738,18 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
                 # start: from it CG stopped at once (the global residual already met tol, the fluid next to the
                 # released walls was not solved again) and on SPlisHSPlasH's dam break (6,519 particles, float32,
                 # 2026-12-17) the paper's form then failed at t = 0.25 s instead of 0.90 s; on PySPH's the paper's
-                # form at 0.36 s instead of 0.74 s and the standard form at 0.73 s instead of reaching t = 1 s
+                # form at 0.36 s instead of 0.74 s and the standard form at 0.73 s instead of reaching t = 1 s.
+                # Retried 2026-12-23 for the standard form alone (float32, tol 1e-3; the paper's incremental form
+                # failed examples/validate_dam_break.py at a/30 with it, density 5.02 % at t = 0.445 s): the
+                # second solve then takes about 3 operator applications instead of about 9 (SPlisHSPlasH's dam
+                # break at `--cfl 0.75`: 11.5 a step against 18.1, the run 0.72-0.875 of the time in five pairs
+                # of processes), but at a fixed dt on PySPH's geometry 2 of 6 runs (dt 0.8-1.2 times the default)
+                # stopped at the far-wall impact (density 5.6 % at t = 0.73 s; CG stalled at 1.5e-3 in both
+                # solves at t = 0.86 s) where all 6 from the last step's pressure reached t = 1 s. The speed is
+                # the tolerance's allowance, not a better start: the release leaves a residual near tol, and
+                # asking the second solve for a tenth of its own starting residual as well cost more applications
+                # than this cold start (17-28 a step); in float64 at tol 1e-6 the start made no difference (22
+                # against 22 applications at step 11 of the falling column, dx = a/10). Not adopted.
                 dp, info, no_dirichlet = jax.lax.cond(jnp.any(release), lambda: velocity_increment(ps_released, rhs),
                                                       lambda: (dp, info, no_dirichlet))
         else:
