@@ -117,15 +117,18 @@ def main(argv=None):
     wall = time.perf_counter() - t0
     t, u, v = frames[-1]
     lid = float(np.linalg.norm(base.lid_velocity))
-    inner_u = (u_ghia[:, 0] > 0) & (u_ghia[:, 0] < 1)  # the wall points are boundary values, not solved
-    inner_v = (v_ghia[:, 0] > 0) & (v_ghia[:, 0] < 1)
-    err_u = float(np.max(np.abs(u - u_ghia[:, 1])[inner_u]) / lid)
-    err_v = float(np.max(np.abs(v - v_ghia[:, 1])[inner_v]) / lid)
+
+    def linf_over_lid(profile, ghia):
+        """L-inf error / U of a centreline profile against Ghia's, over the inner points (the wall points are
+        boundary values, not solved)."""
+        inner = (ghia[:, 0] > 0) & (ghia[:, 0] < 1)
+        return float(np.max(np.abs(profile - ghia[:, 1])[inner]) / lid)
+
+    err_u, err_v = linf_over_lid(u, u_ghia), linf_over_lid(v, v_ghia)
     in_window = frames[-args.samples:]  # frames come every window / samples, the last at t_end
     u_mean = np.mean([f[1] for f in in_window], axis=0)
     v_mean = np.mean([f[2] for f in in_window], axis=0)
-    err_u_mean = float(np.max(np.abs(u_mean - u_ghia[:, 1])[inner_u]) / lid)
-    err_v_mean = float(np.max(np.abs(v_mean - v_ghia[:, 1])[inner_v]) / lid)
+    err_u_mean, err_v_mean = linf_over_lid(u_mean, u_ghia), linf_over_lid(v_mean, v_ghia)
     change = None
     if len(frames) > args.samples:  # the frame a window before the last
         _, u0, v0 = frames[-args.samples - 1]

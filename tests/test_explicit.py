@@ -1,6 +1,7 @@
 """The explicit variational integrator (eq. 10): eq. (9) satisfied, bounded energy error,
 neighbour-list overflow handled, hydrostatic tank."""
 import dataclasses
+import re
 
 import jax
 import jax.numpy as jnp
@@ -138,8 +139,6 @@ def test_pair_sums_hold_no_pair_major_vectors(name, method, changes):
     velocities stacked, the explicit Taylor-Green rollout gradient took 1.4 times as long (README, "Gradient cost
     and memory"). Lowered only, not compiled. 16 per side: jax-md's own list (a box too small for a cell list)
     builds (N, N, d) arrays of its own."""
-    import re
-
     setup = scenes.build(dataclasses.replace(scenes.preset(name), dx=1 / 16, **changes), dtype=jnp.float64,
                          method=method)
     search = setup.neighbor_search()
