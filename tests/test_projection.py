@@ -114,6 +114,52 @@ def test_cg_equals_dense_and_meets_constraint(tank):
     assert np.all(np.asarray(a.pressure_half)[unconstrained] == 0.0)
 
 
+def test_cg_start_costs_one_application_less_and_moves_no_solution_or_derivative():
+    """ConjugateGradient.solve with a start g solves (A + eps D) x = b + eps D g from x0 = g: the solution solving
+    for the change from zero gives (x = g + (A + eps D)^{-1} (b - A g)), with one application of A fewer (jax's CG
+    applies A to its x0 once; from zero the change's rhs b - A g costs one more), and tangents (forward mode, whose
+    solves start at g scaled by the tangent's component along b) and cotangents equal a dense solve's."""
+    rng = np.random.default_rng(5)
+    n = 60
+    q = rng.normal(size=(n, n))
+    mat = jnp.asarray(q @ q.T + n * np.eye(n))
+    diagonal = jnp.diag(mat)
+    x_true = jnp.asarray(rng.normal(size=n))
+    b = mat @ x_true
+    g = x_true + 0.01 * jnp.asarray(rng.normal(size=n))  # a good start, as the last step's pressure is
+    eps = 1e-6
+    slv = ConjugateGradient(tol=1e-12, regularization=eps)
+    calls = []
+
+    def op(v):
+        jax.debug.callback(lambda: calls.append(1))
+        return mat @ v
+
+    x, info = jax.jit(lambda b, g: slv.solve(op, b, diagonal, n, 0.0, guess=g))(b, g)
+    jax.block_until_ready(x)
+    with_start, calls[:] = len(calls), []
+    y, _ = jax.jit(lambda b, g: slv.solve(op, b - op(g), diagonal, n, 0.0))(b, g)
+    jax.block_until_ready(y)
+    from_zero = len(calls)
+    assert float(info.residual) < 1e-6  # of A x = b: the shift's eps D (x - g) is left, tol is met on the shifted system
+    assert with_start <= from_zero - 1, (with_start, from_zero)
+    shifted = mat + eps * jnp.diag(diagonal)
+    expected = g + jnp.linalg.solve(shifted, b - mat @ g)
+    np.testing.assert_allclose(np.asarray(x), np.asarray(expected), rtol=0, atol=1e-10)
+    np.testing.assert_allclose(np.asarray(y + g), np.asarray(expected), rtol=0, atol=1e-10)
+    # derivatives: in b, d x = (A + eps D)^{-1} d b; in g, (A + eps D)^{-1} eps D d g
+    db, dg = jnp.asarray(rng.normal(size=n)), jnp.asarray(rng.normal(size=n))
+    solve = lambda b, g: slv.solve(op, b, diagonal, n, 0.0, guess=g)[0]  # noqa: E731
+    _, tangent = jax.jvp(solve, (b, g), (1e-6 * db, dg))
+    exact = jnp.linalg.solve(shifted, 1e-6 * db + eps * diagonal * dg)
+    np.testing.assert_allclose(np.asarray(tangent), np.asarray(exact), rtol=0, atol=1e-9 * float(jnp.abs(exact).max()))
+    w = jnp.asarray(rng.normal(size=n))
+    grad_b, grad_g = jax.grad(lambda b, g: jnp.dot(w, solve(b, g)), argnums=(0, 1))(b, g)
+    lam = jnp.linalg.solve(shifted, w)
+    np.testing.assert_allclose(np.asarray(grad_b), np.asarray(lam), rtol=0, atol=1e-10)
+    np.testing.assert_allclose(np.asarray(grad_g), np.asarray(eps * diagonal * lam), rtol=0, atol=1e-12)
+
+
 def test_pressure_force_from_autodiff_equals_eq31(tank):
     setup, state, search = tank
     pairs = pairs_of(search.allocate(state.position))

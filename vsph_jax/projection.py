@@ -167,13 +167,14 @@ class LinearSolver(eqx.Module):
     """Strategy for solving the SPD pressure system A x = b (matrix-free)."""
 
     @abc.abstractmethod
-    def solve(self, operator, rhs, diagonal, n: int, scale):
+    def solve(self, operator, rhs, diagonal, n: int, scale, guess=None):
         """Return (x, SolveInfo).
 
         Convergence is ``|A x - b| <= tol * max(|b|, scale)``: ``scale`` is the norm the
         right-hand side would have if the flow were fully compressive (see
         :func:`fractional_step`), so a flow that is already divergence-free (|b| at
-        round-off) does not ask CG for digits that are not there.
+        round-off) does not ask CG for digits that are not there. ``guess``: where an iterative
+        solver may start (the last step's pressure); the solution must not depend on it.
         """
 
 
@@ -209,13 +210,28 @@ class ConjugateGradient(LinearSolver):
     jacobi: bool = eqx.field(static=True, default=True)
     regularization: float = eqx.field(static=True, default=1e-10)
 
-    def solve(self, operator, rhs, diagonal, n, scale):
-        """Solve (A + eps diag(A)) x = b; the reported residual is that of A x = b.
+    def solve(self, operator, rhs, diagonal, n, scale, guess=None):
+        """Solve (A + eps diag(A)) x = b + eps diag(A) g for a start g (``guess``, 0 if None); the
+        reported residual is that of A x = b.
 
         The shift ``eps = regularization`` keeps CG from breaking down on the exact null
         modes of a perfect lattice (uniform and period-2 pressure patterns exert no force
         on a regular lattice, so a periodic box starts singular); it must stay well below
-        ``tol`` times the smallest resolved eigenvalue (about 1e-3 of diag(A)).
+        ``tol`` times the smallest resolved eigenvalue (about 1e-3 of diag(A)). With a start the
+        shift acts on the change x - g only: x = g + (A + eps diag(A))^{-1} (b - A g), the system that
+        solving for the difference from zero gives, so no x depends on g beyond round-off and the shift's
+        O(eps), in value and in derivative ((A + eps D)^{-1} eps D both ways).
+
+        The start. CG begins at x0 = g, so its first residual b - A g is the only application of A
+        before the iterations (solving for the difference from zero costs two: A g for the difference's
+        rhs, and the A x0 = A 0 that jax's CG computes). The solve inside ``lax.custom_linear_solve`` is
+        also the one its forward-mode tangents reuse (``jax.jvp``, on rhs's tangents), so the start must
+        be linear in the rhs, and small for a small rhs: x0(b) = g (b0 . b) / (b0 . b0) with b0 the
+        forward rhs (g, b0 held constant: ``stop_gradient``), which is g at b = b0 and, for a tangent,
+        g scaled by that tangent's component along b0. Measured 2026-12-24 (SPlisHSPlasH's dam break, float32,
+        the standard form, six steps from one state at t = 0.5 s): the same iterations as from zero and one
+        application fewer per solve, about 2 of 20 a step (README, "Benchmarks"). ``tests/test_projection.py``
+        checks the count, the solution and both modes' derivatives against dense solves.
         """
         precond = None
         if self.jacobi:
@@ -231,15 +247,26 @@ class ConjugateGradient(LinearSolver):
         # consistent solve read as a relative residual of 0.71)
         active = diagonal > 0
         rhs = jnp.where(active, rhs, 0.0)
+        b = rhs
+        start = None
+        if guess is not None:
+            guess = jnp.where(active, guess, 0.0)
+            b = rhs + self.regularization * diagonal * guess  # the shift on x - g only (see above)
+            g, b_ref = jax.lax.stop_gradient(guess), jax.lax.stop_gradient(b)
+            bb = jnp.vdot(b_ref, b_ref)
+            start = lambda v: g * (jnp.vdot(b_ref, v) / jnp.where(bb > 0, bb, 1.0))  # noqa: E731
         # the forward rule |r| <= tol max(|b0|, scale) as a relative tolerance (see the class docstring)
-        b0 = jnp.linalg.norm(rhs)
+        b0 = jnp.linalg.norm(b)
         floor = jax.lax.stop_gradient(jnp.maximum(1.0, scale / jnp.where(b0 > 0, b0, 1.0)))
 
-        def cg_at(tol):
-            return lambda matvec, b: jsl.cg(matvec, b, tol=tol, atol=0.0, maxiter=self.maxiter, M=precond)[0]
+        def cg_at(tol, start=None):
+            def cg(matvec, v):
+                x0 = None if start is None else start(v)
+                return jsl.cg(matvec, v, x0=x0, tol=tol, atol=0.0, maxiter=self.maxiter, M=precond)[0]
+            return cg
 
-        x = jax.lax.custom_linear_solve(shifted, rhs, solve=cg_at(self.tol * floor), transpose_solve=cg_at(self.tol),
-                                        symmetric=True)
+        x = jax.lax.custom_linear_solve(shifted, b, solve=cg_at(self.tol * floor, start),
+                                        transpose_solve=cg_at(self.tol), symmetric=True)
         x = jnp.where(active, x, 0.0)
         return x, _info(operator, x, rhs, self.tol, scale)
 
@@ -258,8 +285,8 @@ class DenseSolve(LinearSolver):
 
     tol: float = eqx.field(static=True, default=1e-8)
 
-    def solve(self, operator, rhs, diagonal, n, scale):
-        eye = jnp.eye(n, dtype=rhs.dtype)
+    def solve(self, operator, rhs, diagonal, n, scale, guess=None):
+        eye = jnp.eye(n, dtype=rhs.dtype)  # exact: the start does not matter
         a = jax.vmap(operator, in_axes=1, out_axes=1)(eye)
         active = diagonal > 0
         # rows/columns without a constraint are identity rows with zero right-hand side
@@ -610,8 +637,10 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
     def get_solver(dtype):
         return default_solver(dtype) if solver is None else solver
 
-    def solve_with(ps, slv, diagonal, rhs, scale):
-        y, info = slv.solve(ps.apply, jnp.where(ps.constrained, rhs, 0.0), diagonal, rhs.shape[0], scale)
+    def solve_with(ps, slv, diagonal, rhs, scale, guess=None):
+        if guess is not None:
+            guess = jnp.where(ps.constrained, guess, 0.0)
+        y, info = slv.solve(ps.apply, jnp.where(ps.constrained, rhs, 0.0), diagonal, rhs.shape[0], scale, guess=guess)
         return jnp.where(ps.constrained, y, 0.0), info
 
     def rhs_scale(ps, system, speed):
@@ -680,19 +709,20 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
                 rhs = jnp.where(no_dirichlet & ps.constrained, rhs - mean, rhs)
                 if guess is None:
                     return solve_with(ps, slv, diagonal, rhs, scale)
-                # start from `guess`: solve for the difference (A guess lies in A's range exactly, so only the
-                # physical rhs has its mean removed and the solution does not depend on the guess). The
-                # tolerance is relative to the whole system's rhs, |A (y + guess) - b| <= tol |b|: relative to
-                # the difference's rhs, which a good guess makes round-off, float32 cannot meet it (the dam break
-                # at dx = 0.03 from rest stopped at step 1 with a "residual" of 0.71 of a rhs of round-off)
-                # (over the rows the solvers keep: diagonal > 0, see ConjugateGradient.solve). Starting CG at
-                # x0 = guess instead would save the application of A to the guess that jax's CG makes to 0, but
-                # it took 12 operator applications a step against 6 (SPlisHSPlasH's dam break at t = 0.31 s,
-                # 2026-12-22), likely because the solvers' shift eps diag(A) (ConjugateGradient.solve) then acts
-                # on the whole pressure, whose diag(A) image is far larger than its A image, not on the change
+                # start from `guess` (only the physical rhs has its mean removed: the solution does not depend
+                # on the start). The tolerance is relative to the whole system's rhs, |A x - b| <= tol |b|:
+                # relative to the change's rhs b - A guess, which a good guess makes round-off, float32 cannot
+                # meet it (the dam break at dx = 0.03 from rest stopped at step 1 with a "residual" of 0.71 of
+                # a rhs of round-off) (over the rows the solvers keep: diagonal > 0, see
+                # ConjugateGradient.solve). CG starts at x0 = guess with the solvers' shift eps diag(A) on the
+                # change x - guess only (ConjugateGradient.solve). Until 2026-12-24 this solved for the change
+                # from zero, rhs - A guess, which costs one application more (A guess, and jax's CG's A 0); a
+                # start at x0 = guess with the shift on the whole pressure (2026-12-22) took 12 operator
+                # applications a step against 6 (SPlisHSPlasH's dam break at t = 0.31 s): the shifted system
+                # is then another one, off by eps diag(A) guess, whose image of a whole pressure is far
+                # larger than its A image
                 whole = jnp.linalg.norm(jnp.where(diagonal > 0, rhs, 0.0))
-                y, info = solve_with(ps, slv, diagonal, rhs - ps.apply(guess), jnp.maximum(scale, whole))
-                return y + guess, info
+                return solve_with(ps, slv, diagonal, rhs, jnp.maximum(scale, whole), guess=guess)
 
             return known, no_dirichlet, solve
 
