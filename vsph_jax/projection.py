@@ -716,11 +716,12 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
                 # a rhs of round-off) (over the rows the solvers keep: diagonal > 0, see
                 # ConjugateGradient.solve). CG starts at x0 = guess with the solvers' shift eps diag(A) on the
                 # change x - guess only (ConjugateGradient.solve). Until 2026-12-24 this solved for the change
-                # from zero, rhs - A guess, which costs one application more (A guess, and jax's CG's A 0); a
+                # from zero, rhs - A guess, which costs one application more (A guess, and jax's CG's A 0). A
                 # start at x0 = guess with the shift on the whole pressure (2026-12-22) took 12 operator
-                # applications a step against 6 (SPlisHSPlasH's dam break at t = 0.31 s): the shifted system
-                # is then another one, off by eps diag(A) guess, whose image of a whole pressure is far
-                # larger than its A image
+                # applications a step against 6 (SPlisHSPlasH's dam break at t = 0.31 s), put down then to the
+                # shift; but eps diag(A) guess is small there (4e-7 against a stopping residual of 6e-3 at
+                # t = 0.5 s, 2026-12-24), so that cause is not established (the two trajectories' states also
+                # differ in what a step costs: 4 against 8 applications a solve at t = 0.31 s, either code)
                 whole = jnp.linalg.norm(jnp.where(diagonal > 0, rhs, 0.0))
                 return solve_with(ps, slv, diagonal, rhs, jnp.maximum(scale, whole), guess=guess)
 
