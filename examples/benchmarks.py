@@ -649,12 +649,12 @@ def counting_solver(dtype: str):
         _Counter.calls += 1
 
     class Counting(ConjugateGradient):
-        def solve(self, operator, rhs, diagonal, n_, scale, guess=None):
+        def solve_deferred(self, operator, rhs, diagonal, n_, scale, guess=None):  # what the step calls
             def op(v):
                 jax.debug.callback(count)
                 return operator(v)
 
-            return super().solve(op, rhs, diagonal, n_, scale, guess=guess)
+            return super().solve_deferred(op, rhs, diagonal, n_, scale, guess=guess)
 
     default = default_solver(getattr(jnp, dtype))
     return Counting(**{f.name: getattr(default, f.name) for f in dataclasses.fields(default)})

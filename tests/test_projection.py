@@ -319,6 +319,48 @@ def test_unilateral_walls_release_the_pulling_walls(constraint):
     assert pull_u > -0.02 and zero_u > zero_b + 10  # released: P = 0 on the walls that pulled
 
 
+def test_unilateral_first_solve_computes_its_info_only_where_kept():
+    """The unilateral walls' first solve hands its SolveInfo on as a function (LinearSolver.solve_deferred), called
+    only where no wall was released: in steps that solve again its true residual (an application of A) is not
+    computed. Against the same solver computing it at once (20 steps of the falling column, float64): the same
+    states bit for bit, and fewer applications, at most one a step."""
+    scene = dataclasses.replace(scenes.preset("dam_break"), dx=0.1)
+    setup = scenes.build(scene, dtype=jnp.float64, method="isph")
+    system, dt = setup.system, jnp.asarray(setup.dt)
+    search = neighbor_search(system.space, setup.cutoff, setup.skin)
+    calls = []
+
+    def counted(operator):
+        def op(v):
+            jax.debug.callback(lambda: calls.append(1))
+            return operator(v)
+        return op
+
+    class Deferred(ConjugateGradient):
+        def solve_deferred(self, operator, rhs, diagonal, n, scale, guess=None):
+            return super().solve_deferred(counted(operator), rhs, diagonal, n, scale, guess=guess)
+
+    class Eager(ConjugateGradient):
+        def solve_deferred(self, operator, rhs, diagonal, n, scale, guess=None):
+            x, info = super().solve_deferred(counted(operator), rhs, diagonal, n, scale, guess=guess)
+            done = info()
+            return x, lambda: done
+
+    found = {}
+    for solver in (Deferred(tol=1e-6), Eager(tol=1e-6)):
+        init, step = fractional_step(search, solver=solver, **(scene.projection_options | {"wall_contact": "unilateral"}))
+        nbrs = search.allocate(setup.state.position)
+        state, _ = jax.jit(init)(setup.state, nbrs, system, dt)
+        calls.clear()
+        state, nbrs, stats = driver.chunk_function(step, 20)(state, nbrs, system, dt)
+        jax.block_until_ready(state.position)
+        found[type(solver).__name__] = (len(calls), np.asarray(state.position), np.asarray(stats.solver_residual))
+    (n_d, x_d, r_d), (n_e, x_e, r_e) = found["Deferred"], found["Eager"]
+    np.testing.assert_array_equal(x_d, x_e)
+    np.testing.assert_array_equal(r_d, r_e)
+    assert 0 < n_e - n_d <= 20, (n_d, n_e)
+
+
 def test_position_level_dam_break_gets_through_the_far_wall_impact():
     """The position level with the open tank's unilateral walls runs the dam break (dx = a/20, float32, the
     default dt) to t = 1 s, through the surge's impact on the far wall (t ~ 0.8-0.9 s), where the paper's velocity

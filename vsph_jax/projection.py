@@ -177,6 +177,15 @@ class LinearSolver(eqx.Module):
         solver may start (the last step's pressure); the solution must not depend on it.
         """
 
+    def solve_deferred(self, operator, rhs, diagonal, n: int, scale, guess=None):
+        """``(x, info)`` with ``info`` a function returning the :class:`SolveInfo`, for a caller that may discard it
+        (the unilateral walls' first solve, replaced by the second in most steps): called inside the branch that keeps
+        it, its true residual's application of A runs only there. This default solves at once; a solver that can
+        put the residual off overrides it (:class:`ConjugateGradient`). The step calls this method, so a subclass of
+        :class:`ConjugateGradient` that wraps the operator (a counting one, say) wraps it here, not in :meth:`solve`."""
+        x, info = self.solve(operator, rhs, diagonal, n, scale, guess=guess)
+        return x, lambda: info
+
 
 def _info(operator, x, rhs, tol, scale):
     r = operator(x) - rhs
@@ -211,6 +220,11 @@ class ConjugateGradient(LinearSolver):
     regularization: float = eqx.field(static=True, default=1e-10)
 
     def solve(self, operator, rhs, diagonal, n, scale, guess=None):
+        """See :meth:`solve_deferred`: the solution and its :class:`SolveInfo`."""
+        x, info = self.solve_deferred(operator, rhs, diagonal, n, scale, guess=guess)
+        return x, info()
+
+    def solve_deferred(self, operator, rhs, diagonal, n, scale, guess=None):
         """Solve (A + eps diag(A)) x = b + eps diag(A) g for a start g (``guess``, 0 if None); the
         reported residual is that of A x = b.
 
@@ -268,7 +282,7 @@ class ConjugateGradient(LinearSolver):
         x = jax.lax.custom_linear_solve(shifted, b, solve=cg_at(self.tol * floor, start),
                                         transpose_solve=cg_at(self.tol), symmetric=True)
         x = jnp.where(active, x, 0.0)
-        return x, _info(operator, x, rhs, self.tol, scale)
+        return x, lambda: _info(operator, x, rhs, self.tol, scale)
 
 
 def default_solver(dtype) -> ConjugateGradient:
@@ -637,11 +651,13 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
     def get_solver(dtype):
         return default_solver(dtype) if solver is None else solver
 
-    def solve_with(ps, slv, diagonal, rhs, scale, guess=None):
+    def solve_with(ps, slv, diagonal, rhs, scale, guess=None, deferred=False):
+        """The solve on the constrained unknowns; ``deferred``: its SolveInfo as a function (LinearSolver.solve_deferred)."""
         if guess is not None:
             guess = jnp.where(ps.constrained, guess, 0.0)
-        y, info = slv.solve(ps.apply, jnp.where(ps.constrained, rhs, 0.0), diagonal, rhs.shape[0], scale, guess=guess)
-        return jnp.where(ps.constrained, y, 0.0), info
+        y, info = slv.solve_deferred(ps.apply, jnp.where(ps.constrained, rhs, 0.0), diagonal, rhs.shape[0], scale,
+                                     guess=guess)
+        return jnp.where(ps.constrained, y, 0.0), (info if deferred else info())
 
     def rhs_scale(ps, system, speed):
         """|b| of a fully compressive flow: D_w rho0 |v| / h per constrained unknown."""
@@ -699,7 +715,7 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
             no_dirichlet = ~jnp.any(ps.unknown & ~ps.constrained)
             n_constrained = jnp.maximum(jnp.sum(ps.constrained), 1)
 
-            def solve(rhs, guess=None):
+            def solve(rhs, guess=None, deferred=False):
                 # No Dirichlet value (periodic box, closed channel): a uniform pressure exerts no force, so
                 # A is (nearly) singular along the constant and the system is consistent only for a rhs
                 # orthogonal to it (the rhs's mean is the rate of the total SPH volume, round-off and
@@ -708,7 +724,7 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
                 mean = jnp.sum(jnp.where(ps.constrained, rhs, 0.0)) / n_constrained
                 rhs = jnp.where(no_dirichlet & ps.constrained, rhs - mean, rhs)
                 if guess is None:
-                    return solve_with(ps, slv, diagonal, rhs, scale)
+                    return solve_with(ps, slv, diagonal, rhs, scale, deferred=deferred)
                 # start from `guess` (only the physical rhs has its mean removed: the solution does not depend
                 # on the start). The tolerance is relative to the whole system's rhs, |A x - b| <= tol |b|:
                 # relative to the change's rhs b - A guess, which a good guess makes round-off, float32 cannot
@@ -723,7 +739,7 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
                 # t = 0.5 s, 2026-12-24), so that cause is not established (the two trajectories' states also
                 # differ in what a step costs: 4 against 8 applications a solve at t = 0.31 s, either code)
                 whole = jnp.linalg.norm(jnp.where(diagonal > 0, rhs, 0.0))
-                return solve_with(ps, slv, diagonal, rhs, jnp.maximum(scale, whole), guess=guess)
+                return solve_with(ps, slv, diagonal, rhs, jnp.maximum(scale, whole), guess=guess, deferred=deferred)
 
             return known, no_dirichlet, solve
 
@@ -738,18 +754,18 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
                 rhs = rhs + (1.0 + theta) * density_feedback / dt * ps.restrict(ps.weight * err)
             return rhs
 
-        def velocity_increment(ps, rhs):
-            """The solve of eq. (41) for the constrained set of ``ps``."""
+        def velocity_increment(ps, rhs, deferred=False):
+            """The solve of eq. (41) for the constrained set of ``ps``; ``deferred``: its SolveInfo as a function."""
             known, no_dirichlet, solve = solver_for(ps)
             if incremental:
                 rhs = rhs - ps.apply_from(known)
-                y, info = solve(rhs)
+                y, info = solve(rhs, deferred=deferred)
                 return y + known, info, no_dirichlet
             # Chorin's form drops P^{n-1/2}, so its Dirichlet values are all zero (nothing to move to the rhs).
             # The whole pressure: CG starts from the last step's (P^{n-1/2} = that step's dP) by solving for
             # the difference; from zero, float32 CG stalled at 1.01e-3 > tol on the 4,851-particle dam break
             # (the whole hydrostatic pressure each step)
-            y, info = solve(rhs, guess=jnp.where(ps.constrained, state.pressure_half, 0.0))
+            y, info = solve(rhs, guess=jnp.where(ps.constrained, state.pressure_half, 0.0), deferred=deferred)
             return y + known, info, no_dirichlet
 
         def release_pulling_walls(ps, dp):
@@ -761,8 +777,11 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
 
         if constraint == "velocity":
             rhs = constraint_rhs()
-            dp, info, no_dirichlet = velocity_increment(ps, rhs)
-            if wall_contact == "unilateral":
+            unilateral = wall_contact == "unilateral"
+            # unilateral: the first solve's SolveInfo is computed only where it is kept, no wall released (its true
+            # residual is an application of A, and most steps release some walls and solve again)
+            dp, info, no_dirichlet = velocity_increment(ps, rhs, deferred=unilateral)
+            if unilateral:
                 # the released walls' system is solved again (release_pulling_walls)
                 release, ps_released = release_pulling_walls(ps, dp)
                 # the second solve reuses the first one's rhs (the same vector) but not its solution as a
@@ -782,7 +801,7 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
                 # than this cold start (17-28 a step); in float64 at tol 1e-6 the start made no difference (22
                 # against 22 applications at step 11 of the falling column, dx = a/10). Not adopted.
                 dp, info, no_dirichlet = jax.lax.cond(jnp.any(release), lambda: velocity_increment(ps_released, rhs),
-                                                      lambda: (dp, info, no_dirichlet))
+                                                      lambda: (dp, info(), no_dirichlet))
         else:
             known, no_dirichlet, solve = solver_for(ps)
             rho0 = system.model.rest_density
