@@ -300,7 +300,8 @@ class DenseSolve(LinearSolver):
     tol: float = eqx.field(static=True, default=1e-8)
 
     def solve(self, operator, rhs, diagonal, n, scale, guess=None):
-        eye = jnp.eye(n, dtype=rhs.dtype)  # exact: the start does not matter
+        # exact: a start (guess) has nothing to do
+        eye = jnp.eye(n, dtype=rhs.dtype)
         a = jax.vmap(operator, in_axes=1, out_axes=1)(eye)
         active = diagonal > 0
         # rows/columns without a constraint are identity rows with zero right-hand side
@@ -762,10 +763,10 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
                 y, info = solve(rhs, deferred=deferred)
                 return y + known, info, no_dirichlet
             # Chorin's form drops P^{n-1/2}, so its Dirichlet values are all zero (nothing to move to the rhs).
-            # The whole pressure: CG starts from the last step's (P^{n-1/2} = that step's dP) by solving for
-            # the difference; from zero, float32 CG stalled at 1.01e-3 > tol on the 4,851-particle dam break
-            # (the whole hydrostatic pressure each step)
-            y, info = solve(rhs, guess=jnp.where(ps.constrained, state.pressure_half, 0.0), deferred=deferred)
+            # The whole pressure: CG starts from the last step's (P^{n-1/2} = that step's dP; solve_with keeps
+            # it on the constrained unknowns); from zero, float32 CG stalled at 1.01e-3 > tol on the
+            # 4,851-particle dam break (the whole hydrostatic pressure each step)
+            y, info = solve(rhs, guess=state.pressure_half, deferred=deferred)
             return y + known, info, no_dirichlet
 
         def release_pulling_walls(ps, dp):
