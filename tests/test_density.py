@@ -153,6 +153,14 @@ def test_dense_rebuild_equals_jax_md(dim, periodic):
     internal = space.internal(x1)
     rebuild = jax.jit(search._rebuild_dense)  # compiled, as the driver runs it (op by op it takes much longer)
     ours = rebuild(internal, nbrs)
+    # its cell list (one sort of packed keys) is jax-md's to the bit, overflow bit included
+    for capacity in (nbrs.cell_list_capacity, 2):
+        mine = jax.jit(search._cell_list, static_argnums=1)(internal, capacity)
+        with jax.numpy_rank_promotion("allow"):
+            ref = nbrs.cell_list_fn.update(internal, capacity)
+        for field in ("position_buffer", "id_buffer", "particle_cell_id", "did_buffer_overflow"):
+            np.testing.assert_array_equal(np.asarray(getattr(mine, field)), np.asarray(getattr(ref, field)))
+        assert bool(mine.did_buffer_overflow) == (capacity == 2)
     with jax.numpy_rank_promotion("allow"):
         theirs = jax.jit(search._fns.update)(internal, nbrs)
     assert not bool(did_overflow(ours)) and not bool(did_overflow(theirs))
@@ -301,14 +309,28 @@ def test_support_pairs_keep_exactly_the_pairs_within_2h(fmt):
         assert bool(lost)
 
 
-@pytest.mark.parametrize("k", [1, 7, 32, 48, 100, 180])
-def test_running_count_equals_cumsum(k):
-    """The compactions' running count (triangular products, by blocks of 32) equals jnp.cumsum exactly."""
-    from vsph_jax.neighbors import _running_count
+@pytest.mark.parametrize("k", [1, 7, 16, 33, 48, 100, 180])
+def test_compact_rows_equals_the_running_count_and_scatter(k):
+    """The compaction by packed words and a set-bit table (neighbors._compact_rows) gives each row's kept values in
+    order, then the fill, and flags a row that kept more than the capacity, exactly as jax-md's running count and
+    scatter do: rows full, empty and in between, capacities below, at and above the fullest row."""
+    from vsph_jax.neighbors import _compact_rows
 
-    mask = np.random.default_rng(k).random((257, k)) < 0.6
-    mask[3] = True  # a full row: the largest counts
-    np.testing.assert_array_equal(np.asarray(_running_count(jnp.asarray(mask))), np.cumsum(mask, axis=1))
+    rng = np.random.default_rng(k)
+    keep = rng.random((257, k)) < 0.4
+    keep[3] = True   # a full row
+    keep[4] = False  # an empty one
+    values = rng.integers(0, 10_000, (257, k)).astype(np.int32)
+    most = int(keep.sum(axis=1).max())
+    for capacity in sorted({1, max(most - 1, 1), most, most + 5}):
+        want = np.full((257, capacity + 1), -1, np.int32)
+        for row in range(257):  # the reference: jax-md's running count, each kept value to its slot
+            slots = np.cumsum(keep[row]) - 1
+            for col in np.nonzero(keep[row])[0]:
+                want[row, min(slots[col], capacity)] = values[row, col]
+        got, lost = _compact_rows(jnp.asarray(keep), jnp.asarray(values), capacity, -1)
+        np.testing.assert_array_equal(np.asarray(got), want[:, :capacity])
+        assert bool(lost) == (most > capacity)
 
 
 def test_jax_md_without_its_package_init():

@@ -98,36 +98,59 @@ FORMATS = ("dense", "sparse")
 _EXACT = jax.lax.Precision.HIGHEST
 
 
-def _running_count(mask: jax.Array, block: int = 32) -> jax.Array:
-    """``jnp.cumsum(mask, axis=1)`` of an (N, K) boolean array, int32, as products with triangular matrices.
+_CHUNK = 16  # slots a row's keep mask is packed by in _compact_rows (one 16-bit word each)
 
-    XLA on this CPU runs an integer cumulative sum along the minor axis as a reduce-window, the slowest part
-    of the list compactions here: on SPlisHSPlasH's dam break (6,519 x 48, 2026-12-17) 2.6-3.0 ms against
-    0.9-1.3 ms for the product with a triangular matrix. Wide rows go by blocks of ``block`` slots: a
-    triangular product within each block, the blocks' totals summed in turn. Counts are small integers, exact
-    in float32 (HIGHEST precision: no TF32 rounding of the inputs on accelerators either)."""
-    n, k = mask.shape
-    if k == 0:
-        return jnp.zeros((n, 0), jnp.int32)
-    b = min(k, block)
-    pad = (-k) % b
-    m = jnp.pad(mask, ((0, 0), (0, pad))).astype(jnp.float32).reshape(n, -1, b)
-    within = jnp.einsum("ncb,bd->ncd", m, jnp.asarray(np.triu(np.ones((b, b), np.float32))), precision=_EXACT)
-    if m.shape[1] > 1:
-        before = jnp.asarray(np.triu(np.ones((m.shape[1],) * 2, np.float32), 1))  # strictly earlier blocks
-        within = within + jnp.einsum("nc,cd->nd", within[:, :, -1], before, precision=_EXACT)[:, :, None]
-    return within.reshape(n, -1)[:, :k].astype(jnp.int32)
+
+@functools.lru_cache(maxsize=1)
+def _set_bit_table() -> np.ndarray:
+    """``table[w * 16 + r]``: the position of the r-th set bit (from 0, lowest first) of the 16-bit word w
+    (0 where w has r or fewer set bits), int8, 1 MiB."""
+    words = np.arange(1 << _CHUNK, dtype=np.int64)
+    bits = (words[:, None] >> np.arange(_CHUNK)) & 1                      # (2^16, 16)
+    rank = np.cumsum(bits, axis=1) - 1                                    # rank of each set bit
+    table = np.zeros((1 << _CHUNK, _CHUNK), np.int8)
+    w, b = np.nonzero(bits)
+    table[w, rank[w, b]] = b
+    return table.reshape(-1)
 
 
 def _compact_rows(keep: jax.Array, values: jax.Array, capacity: int, fill) -> tuple[jax.Array, jax.Array]:
     """Each row's ``values`` where ``keep`` (both (N, K)), in order, in the first ``capacity`` slots, ``fill``
-    after them (jax-md's dense compaction: the running count and a scatter), and whether a row kept more
-    than ``capacity`` (those are dropped: an overflow). The dense rebuild and :meth:`Pairs.compact` use it."""
-    n = keep.shape[0]
-    count = _running_count(keep)
-    slot = jnp.where(keep, jnp.minimum(count - 1, capacity), capacity)
-    out = jnp.full((n, capacity + 1), fill, values.dtype).at[jnp.arange(n)[:, None], slot].set(values)
-    return out[:, :capacity], jnp.max(count, initial=0) > capacity  # counts rise along a row: its last is its max
+    after them, and whether a row kept more than ``capacity`` (those are dropped: an overflow). The dense rebuild
+    and :meth:`Pairs.compact` use it.
+
+    The same result as jax-md's dense compaction (a running count along the row and a scatter of each kept value
+    to its slot), by gathers: the row's mask is packed into 16-bit words (a product with powers of two, exact in
+    float32), their counts' exclusive running sum says which word holds each output slot's value, and a table
+    gives the position of the word's r-th set bit. XLA on this CPU runs a scatter one update at a time; the
+    scatter of the list's 144 candidates a row was the dearest part of a rebuild (SPlisHSPlasH's dam break at
+    t = 0.5 s, 6,519 x 144 candidates into 32 slots, float32, 2026-12-24: 4.4-7.2 ms with the running count by a
+    triangular product and the scatter, 2.2-3.6 ms this way, the same lists)."""
+    n, k = keep.shape
+    if k == 0 or capacity == 0:
+        return jnp.full((n, capacity), fill, values.dtype), jnp.any(keep)
+    pad = (-k) % _CHUNK
+    m = (k + pad) // _CHUNK
+    mask = jnp.pad(keep, ((0, 0), (0, pad))).astype(jnp.float32).reshape(n, m, _CHUNK)
+    weights = np.zeros((_CHUNK, 2), np.float32)
+    weights[:, 0] = 2.0 ** np.arange(_CHUNK)  # the word (< 2^16: exact)
+    weights[:, 1] = 1.0                       # its count
+    packed = jnp.einsum("nmb,bc->nmc", mask, jnp.asarray(weights), precision=_EXACT).astype(jnp.int32)
+    words, counts = packed[..., 0], packed[..., 1]
+    before = jnp.einsum("nm,mc->nc", counts.astype(jnp.float32),  # kept values in the words before each word
+                        jnp.asarray(np.triu(np.ones((m, m), np.float32), 1)), precision=_EXACT).astype(jnp.int32)
+    total = before[:, -1] + counts[:, -1]
+    slot = jnp.arange(capacity, dtype=jnp.int32)[None]
+    word = jnp.zeros((n, capacity), jnp.int32)  # the word that holds each slot's value: the last starting at or before it
+    for c in range(1, m):
+        word = word + (before[:, c:c + 1] <= slot).astype(jnp.int32)
+    at = jnp.arange(n, dtype=jnp.int32)[:, None] * m + word
+    rank = jnp.minimum(slot - before.reshape(-1)[at], _CHUNK - 1)
+    bit = jnp.asarray(_set_bit_table())[words.reshape(-1)[at] * _CHUNK + rank].astype(jnp.int32)
+    column = jnp.minimum(word * _CHUNK + bit, k - 1)
+    out = jnp.where(slot < total[:, None], values.reshape(-1)[jnp.arange(n, dtype=jnp.int32)[:, None] * k + column],
+                    jnp.asarray(fill, values.dtype))
+    return out, jnp.max(total, initial=0) > capacity
 
 
 def _minimum_image(d: jax.Array, box, periodic) -> jax.Array:
@@ -315,7 +338,7 @@ class Pairs(eqx.Module):
         """The pairs where ``keep`` (shaped like ``j``), and whether some were lost.
 
         Dense: each row's kept pairs move, in order, to the first ``capacity`` slots (jax-md's padding
-        index ``n`` after them), by the running count and scatter of jax-md's own dense rebuild; the
+        index ``n`` after them), by the dense rebuild's compaction (:func:`_compact_rows`); the
         second value is True when a row kept more than ``capacity`` (those pairs are dropped: an
         overflow, reported like the list's own). Sparse: the same pairs with ``keep`` in their mask
         (no smaller list: its segment sums do not depend on the slot count), never an overflow."""
@@ -556,6 +579,38 @@ class NeighborSearch(eqx.Module):
             return rebuild(nbrs)  # jax-md's update applies the skin itself
         return jax.lax.cond(stale, rebuild, lambda nb: nb, nbrs)
 
+    def _cell_list(self, internal: jax.Array, capacity: int):
+        """jax-md's cell list of ``internal`` with ``capacity`` slots a cell (its ``cell_list(...).update``), the
+        same buffers, ids and overflow bit, with the particles ordered by cell by one sort of a packed integer key
+        (cell hash * N + particle id) instead of jax-md's ``argsort`` of the hashes: the same stable order. XLA on
+        this CPU sorts a single int32 operand several times faster than a key with its permutation (6,519
+        particles, 2026-12-24: 0.13-0.19 against 0.82-1.33 ms; the whole cell list of SPlisHSPlasH's dam break
+        0.35-0.38 against 1.16-1.77 ms). Where the packed key would overflow the hashes' integer type (int32, or
+        int64 under JAX's 64-bit mode: cells times particles above about 2 x 10^9 in int32), jax-md's ``argsort``."""
+        partition, _ = _jax_md()
+        n, dim = internal.shape
+        # the box as jax-md's cell_list takes it (np.array(jnp.asarray(box))), without staging it into a trace
+        box = np.asarray(self.space.box, dtype=jax.dtypes.canonicalize_dtype(np.float64)).reshape(1, -1)
+        _, cell_size, cells_per_side, cell_count = partition._cell_dimensions(dim, box, self.cutoff + self.skin)
+        multipliers = partition._compute_hash_constants(dim, cells_per_side)
+        with jax.numpy_rank_promotion("allow"):  # jax-md's expressions, so that the cells are its own to the bit
+            cells = jnp.mod(jnp.array(internal / cell_size, dtype=jnp.int32), cells_per_side)
+            hashes = jnp.sum(cells * multipliers, axis=1)
+        ids = jax.lax.iota(hashes.dtype, n)  # int64 under JAX's 64-bit mode (jnp.sum's type), int32 otherwise
+        if int(cell_count) * n <= np.iinfo(hashes.dtype).max:
+            order = (jnp.sort(hashes * n + ids) % n).astype(jnp.int32)
+        else:
+            order = jnp.argsort(hashes).astype(jnp.int32)
+        ids = ids.astype(jnp.int32)
+        slot = hashes[order] * capacity + jnp.mod(ids, capacity)  # jax-md's slots: unique while no cell overflows
+        position_buffer = jnp.zeros((cell_count * capacity, dim), internal.dtype).at[slot].set(internal[order])
+        id_buffer = jnp.full((cell_count * capacity, 1), n, jnp.int32).at[slot].set(order[:, None])
+        occupancy = jax.ops.segment_sum(jnp.ones_like(hashes), hashes, cell_count)
+        return partition.CellList(
+            partition.unflatten_cell_buffer(position_buffer, cells_per_side, dim),
+            partition.unflatten_cell_buffer(id_buffer, cells_per_side, dim),
+            cells, {}, jnp.max(occupancy) > capacity, capacity, cell_size, None)
+
     def _dense_candidates(self, internal: jax.Array, cl) -> tuple[jax.Array, jax.Array]:
         """The candidates of each particle's 3^d cells in jax-md's order (the cells of its
         ``_neighboring_cells_arr``, each cell's slots in turn), (N, 3^d x cell capacity) ids, and which are
@@ -591,8 +646,7 @@ class NeighborSearch(eqx.Module):
         """
         partition, _ = _jax_md()
         pec = partition.PartitionErrorCode
-        with jax.numpy_rank_promotion("allow"):  # jax-md relies on implicit rank promotion
-            cl = nbrs.cell_list_fn.update(internal, nbrs.cell_list_capacity)
+        cl = self._cell_list(internal, nbrs.cell_list_capacity)
         n = internal.shape[0]
         ids, ok = self._dense_candidates(internal, cl)
         idx, lost = _compact_rows(ok, ids.astype(nbrs.idx.dtype), nbrs.max_occupancy, n)
@@ -613,9 +667,7 @@ def _dense_allocator(search: NeighborSearch):
     cl_fn = partition.cell_list(jnp.asarray(search.space.box), r, search.cell_capacity_multiplier)
 
     def occupancy(p, cell_capacity):
-        with jax.numpy_rank_promotion("allow"):  # jax-md relies on implicit rank promotion
-            cl = cl_fn.update(p, cell_capacity)
-        return jnp.max(jnp.sum(search._dense_candidates(p, cl)[1], axis=1))
+        return jnp.max(jnp.sum(search._dense_candidates(p, search._cell_list(p, cell_capacity))[1], axis=1))
 
     def filling(p):
         with jax.numpy_rank_promotion("allow"):
