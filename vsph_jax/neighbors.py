@@ -132,11 +132,11 @@ def _compact_rows(keep: jax.Array, values: jax.Array, capacity: int, fill) -> tu
     pad = (-k) % _CHUNK
     m = (k + pad) // _CHUNK
     mask = jnp.pad(keep, ((0, 0), (0, pad))).astype(jnp.float32).reshape(n, m, _CHUNK)
-    weights = np.zeros((_CHUNK, 2), np.float32)
-    weights[:, 0] = 2.0 ** np.arange(_CHUNK)  # the word (< 2^16: exact)
-    weights[:, 1] = 1.0                       # its count
-    packed = jnp.einsum("nmb,bc->nmc", mask, jnp.asarray(weights), precision=_EXACT).astype(jnp.int32)
-    words, counts = packed[..., 0], packed[..., 1]
+    # each word (< 2^16: exact) and its count, two products (not one (N, words, 2) array: no pair-major stacks,
+    # see tests/test_explicit.py::test_pair_sums_hold_no_pair_major_vectors)
+    words = jnp.einsum("nmb,b->nm", mask, jnp.asarray(2.0 ** np.arange(_CHUNK), jnp.float32),
+                       precision=_EXACT).astype(jnp.int32)
+    counts = jnp.einsum("nmb,b->nm", mask, jnp.ones(_CHUNK, jnp.float32), precision=_EXACT).astype(jnp.int32)
     before = jnp.einsum("nm,mc->nc", counts.astype(jnp.float32),  # kept values in the words before each word
                         jnp.asarray(np.triu(np.ones((m, m), np.float32), 1)), precision=_EXACT).astype(jnp.int32)
     total = before[:, -1] + counts[:, -1]
