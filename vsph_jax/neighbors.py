@@ -589,8 +589,7 @@ class NeighborSearch(eqx.Module):
         int64 under JAX's 64-bit mode: cells times particles above about 2 x 10^9 in int32), jax-md's ``argsort``."""
         partition, _ = _jax_md()
         n, dim = internal.shape
-        # the box as jax-md's cell_list takes it (np.array(jnp.asarray(box))), without staging it into a trace
-        box = np.asarray(self.space.box, dtype=jax.dtypes.canonicalize_dtype(np.float64)).reshape(1, -1)
+        box = _cell_box(self.space)
         _, cell_size, cells_per_side, cell_count = partition._cell_dimensions(dim, box, self.cutoff + self.skin)
         multipliers = partition._compute_hash_constants(dim, cells_per_side)
         with jax.numpy_rank_promotion("allow"):  # jax-md's expressions, so that the cells are its own to the bit
@@ -655,6 +654,13 @@ class NeighborSearch(eqx.Module):
         return dataclasses.replace(nbrs, idx=idx, reference_position=internal, error=err)
 
 
+def _cell_box(space: Space) -> np.ndarray:
+    """The box as jax-md's ``cell_list`` takes it (``np.array(jnp.asarray(box)).reshape(1, -1)``: JAX's default float
+    type), without staging an array into a trace: the cell sizes of :meth:`NeighborSearch._cell_list` and of the
+    allocation's cell filling are then jax-md's to the bit."""
+    return np.asarray(space.box, dtype=jax.dtypes.canonicalize_dtype(np.float64)).reshape(1, -1)
+
+
 @functools.lru_cache(maxsize=64)
 def _dense_allocator(search: NeighborSearch):
     """The compiled stages of :meth:`NeighborSearch._allocate_dense` for one search, kept so that a second
@@ -663,7 +669,7 @@ def _dense_allocator(search: NeighborSearch):
     candidates within ``cutoff + skin`` for a given cell capacity, and the dense rebuild."""
     partition, _ = _jax_md()
     r = search.cutoff + search.skin
-    box = np.array(jnp.asarray(search.space.box)).reshape(1, -1)  # as jax-md's cell_list takes it
+    box = _cell_box(search.space)
     cl_fn = partition.cell_list(jnp.asarray(search.space.box), r, search.cell_capacity_multiplier)
 
     def occupancy(p, cell_capacity):
