@@ -321,8 +321,8 @@ def test_unilateral_walls_release_the_pulling_walls(constraint):
 
 def test_unilateral_first_solve_computes_its_info_only_where_kept():
     """The unilateral walls' first solve hands its SolveInfo on as a function (LinearSolver.solve_deferred), called
-    only where no wall was released: in steps that solve again its true residual (an application of A) is not
-    computed. Against the same solver computing it at once (20 steps of the falling column, float64): the same
+    only where it is kept: never with ``release_tolerance`` > 1 (the default: every step solves again), only where no
+    wall was released with 1; its true residual (an application of A) is not computed where it is not kept. Against the same solver computing it at once (20 steps of the falling column, float64): the same
     states bit for bit, and fewer applications, at most one a step."""
     scene = dataclasses.replace(scenes.preset("dam_break"), dx=0.1)
     setup = scenes.build(scene, dtype=jnp.float64, method="isph")
@@ -359,6 +359,60 @@ def test_unilateral_first_solve_computes_its_info_only_where_kept():
     np.testing.assert_array_equal(x_d, x_e)
     np.testing.assert_array_equal(r_d, r_e)
     assert 0 < n_e - n_d <= 20, (n_d, n_e)
+
+
+def test_unilateral_walls_decide_the_release_at_a_looser_tolerance():
+    """``release_tolerance``: the unilateral walls' first solve only decides which walls pull, at that factor times
+    the solver's tolerance; the step's pressure is always a second solve at the solver's own, from the form's start
+    where walls were released and from the first solution where none was (a continuation: the only solve of the
+    paper's increment that has a start). 20 steps (float64, CG tol 1e-8, the paper's form) of the falling column, where
+    every step releases walls, and of a tank at rest, where none does, with factors 1 and 3: every step's true
+    residual within the tolerance, the same trajectory to the solves' accuracy, and fewer operator applications with
+    3 where walls are released."""
+    calls, starts = [], []
+
+    class Counting(ConjugateGradient):
+        def solve_deferred(self, operator, rhs, diagonal, n, scale, guess=None):
+            if guess is not None:
+                jax.debug.callback(lambda: starts.append(1))
+
+            def op(v):
+                jax.debug.callback(lambda: calls.append(1))
+                return operator(v)
+            return super().solve_deferred(op, rhs, diagonal, n, scale, guess=guess)
+
+    for name, continuations in (("dam_break", 0), ("hydrostatic", 20)):
+        scene = dataclasses.replace(scenes.preset(name), dx=0.1)
+        assert scene.projection_options.get("incremental", True)  # the paper's form: the increment from zero
+        setup = scenes.build(scene, dtype=jnp.float64, method="isph")
+        system, dt = setup.system, jnp.asarray(setup.dt)
+        search = neighbor_search(system.space, setup.cutoff, setup.skin)
+        found = {}
+        for factor in (1.0, 3.0):
+            options = scene.projection_options | {"wall_contact": "unilateral", "release_tolerance": factor}
+            init, step = fractional_step(search, solver=Counting(tol=1e-8), **options)
+            nbrs = search.allocate(setup.state.position)
+            state, _ = jax.jit(init)(setup.state, nbrs, system, dt)
+            calls.clear()
+            starts.clear()
+            state, nbrs, stats = driver.chunk_function(step, 20)(state, nbrs, system, dt)
+            jax.block_until_ready(state.position)
+            assert not bool(jnp.any(stats.solver_failed)) and float(jnp.max(stats.solver_residual)) <= 1e-8, name
+            found[factor] = (len(calls), len(starts), np.asarray(state.position), np.asarray(state.pressure_half))
+        (n_1, starts_1, x_1, p_1), (n_3, starts_3, x_3, p_3) = found[1.0], found[3.0]
+        print(name, "applications", n_1, n_3, "continuations", starts_3)
+        assert starts_1 == 0 and starts_3 == continuations, (name, starts_1, starts_3)
+        if not continuations:
+            assert n_3 < n_1, (name, n_1, n_3)
+        np.testing.assert_allclose(x_3, x_1, rtol=0, atol=1e-9 * float(np.ptp(x_1)), err_msg=name)
+        np.testing.assert_allclose(p_3, p_1, rtol=0, atol=1e-5 * float(np.max(np.abs(p_1))), err_msg=name)
+
+
+def test_release_tolerance_is_a_factor_of_at_least_one():
+    search = neighbor_search(make_space([0.0, 0.0], [1.0, 1.0], [False, False], margin=0.5), 0.2, 0.05)
+    for bad in (0.5, -1, True, "3"):
+        with pytest.raises(ValueError, match=f"release_tolerance={bad!r}"):
+            fractional_step(search, wall_contact="unilateral", release_tolerance=bad)
 
 
 def test_position_level_dam_break_gets_through_the_far_wall_impact():

@@ -147,12 +147,15 @@ from .lagrangian import (System, constraint_density, density, dissipation_of_geo
 from .neighbors import NeighborList, NeighborSearch, did_overflow, mark_slots_overflow, pairs_of
 from .particles import State
 
-__all__ = ["LinearSolver", "ConjugateGradient", "default_solver", "step_pairs", "support_capacity", "DenseSolve", "SolveInfo", "STABILIZATION", "fractional_step", "PressureSystem",
+__all__ = ["LinearSolver", "ConjugateGradient", "default_solver", "step_pairs", "support_capacity", "DenseSolve", "SolveInfo", "STABILIZATION", "RELEASE_TOLERANCE", "fractional_step", "PressureSystem",
            "pressure_system", "check_model", "compliance", "explicit_force"]
 
 
 #: default weight gamma of the pressure stabilisation (fractional_step's ``stabilization``, Scene.pressure_stabilization)
 STABILIZATION = 0.05
+
+#: default factor on the solver's tolerance for the unilateral walls' first solve (fractional_step's ``release_tolerance``)
+RELEASE_TOLERANCE = 3.0
 
 
 class SolveInfo(eqx.Module):
@@ -186,6 +189,12 @@ class LinearSolver(eqx.Module):
         x, info = self.solve(operator, rhs, diagonal, n, scale, guess=guess)
         return x, lambda: info
 
+    def loosened(self, factor: float) -> "LinearSolver":
+        """The same solver stopping at ``factor`` times its tolerance (the unilateral walls' first solve, which
+        only decides which walls pull: :func:`fractional_step`'s ``release_tolerance``). An exact solver
+        (:class:`DenseSolve`) returns itself."""
+        return self
+
 
 def _info(operator, x, rhs, tol, scale):
     r = operator(x) - rhs
@@ -195,7 +204,7 @@ def _info(operator, x, rhs, tol, scale):
 
 
 class ConjugateGradient(LinearSolver):
-    """``jax.scipy.sparse.linalg.cg`` with an optional Jacobi preconditioner.
+    r"""``jax.scipy.sparse.linalg.cg`` with an optional Jacobi preconditioner.
 
     jax.scipy's CG reports no convergence, so the true residual ``|A x - b| / |b|`` is
     computed after the solve and returned. Gradients flow through the solve implicitly
@@ -283,6 +292,9 @@ class ConjugateGradient(LinearSolver):
                                         transpose_solve=cg_at(self.tol), symmetric=True)
         x = jnp.where(active, x, 0.0)
         return x, lambda: _info(operator, x, rhs, self.tol, scale)
+
+    def loosened(self, factor: float) -> "ConjugateGradient":
+        return self if factor == 1 else dataclasses.replace(self, tol=self.tol * factor)
 
 
 def default_solver(dtype) -> ConjugateGradient:
@@ -509,7 +521,8 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
                     newton_iterations: int = 3, free_surface_threshold: float = 0.95, theta: float = 1.0,
                     stabilization: float = STABILIZATION, wall_contact: str = "bilateral", density_feedback: float = 0.0,
                     incremental: bool = True, feedback_compression_only: bool = False,
-                    compact_pairs: bool = True, position_target: str = "compression"):
+                    compact_pairs: bool = True, position_target: str = "compression",
+                    release_tolerance: float = RELEASE_TOLERANCE):
     r"""Build the projection step.
 
     Args:
@@ -532,6 +545,9 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
         wall_contact: ``"bilateral"`` (walls push and pull) or ``"unilateral"`` (a wall unknown
             whose :math:`P^{n+1/2}` comes out negative is released and the system solved again; at the
             position level after the first Newton iteration, the later ones solving the reduced set).
+        release_tolerance: at the velocity level with unilateral walls, the first solve (which decides which
+            walls pull) stops at this many times the solver's tolerance; see "Unilateral walls" below. 1 solves
+            it to the tolerance as the final solve (the code before 2026-12-24's thirty-sixth session).
         density_feedback: ``beta`` of the density-error term (see below); 0 is the paper's.
         feedback_compression_only: the density-error term acts on compression only,
             :math:`\max(\rho - \rho_0, 0)` (see below).
@@ -624,6 +640,24 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
     SPlisHSPlasH's DFSPH and IISPH likewise correct compression only. Where no free surface can form (a
     periodic box, a closed cavity) every deficit is an expansion and the two-sided term is right:
     :attr:`~vsph_jax.scenes.Scene.projection_options` chooses compression only for scenes with a free surface.
+
+    Unilateral walls (``wall_contact="unilateral"``, velocity level). A wall may push but not pull: the first
+    solve gives every wall unknown its :math:`P^{n+1/2}`, those that come out negative are released (P = 0, no
+    constraint) and the reduced system is solved again from the form's own start (the last step's pressure in
+    the standard form, zero for the paper's increment), not from the first solution (the comment at the second
+    solve says why). The first solve is then only the decision which walls pull: on a dam break most steps
+    release some, and the digits of its solution beyond the walls' signs are discarded. So it stops at
+    ``release_tolerance`` times the solver's tolerance (default 3), and a step that releases no wall goes on from
+    its solution, on the same system, to the solver's own tolerance (the start's residual is then that of the
+    looser stop, above the tolerance, so CG goes on from it; a start after a release is another system, where
+    the first solve's residual already met the tolerance). Every step's pressure is thus a solve at the solver's
+    tolerance (its true residual is the step's ``solver_residual``); the released set can differ from that of a
+    solve at the full tolerance only at walls whose pressure is within the looser stop of zero. Measured
+    2026-12-24 (float32, the standard form, to t = 1 s): SPlisHSPlasH's dam break at ``--cfl 0.75`` 10.3
+    operator applications a step against 14.0 at ``release_tolerance=1`` (2 / 5 / 10: 11.6 / 10.8 / 9.5; largest
+    compression 3.8 % against 4.3 %, 3.9 / 4.9 / 4.9 %), at its default fixed dt 6.3 against 8.5; PySPH's dam break
+    at fixed dt 0.8-1.3 times the default: the same runs reach t = 1 s (0.8-1.1) and the same stop at the far
+    wall's impact (1.2, 1.3; density beyond 5 % at t = 0.73 s) with either factor.
     """
     if constraint not in ("velocity", "position"):
         raise ValueError(f"constraint={constraint!r}; allowed: 'velocity', 'position'")
@@ -638,6 +672,10 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
         raise ValueError(f"density_feedback={density_feedback!r}; expected a number >= 0")
     if not 0.0 <= theta <= 1.0:
         raise ValueError(f"theta={theta!r}; expected a number in [0, 1]")
+    if isinstance(release_tolerance, bool) or not (isinstance(release_tolerance, (int, float))
+                                                   and 1.0 <= release_tolerance <= 1e3):
+        raise ValueError(f"release_tolerance={release_tolerance!r}; expected a number in [1, 1000] (a factor on the "
+                         f"solver's tolerance)")
     if constraint == "position" and neighbor.skin == 0:
         raise ValueError("constraint='position' with a neighbour search of skin 0: the position level evaluates "
                          "densities at x^{n+1} with the list built at x^n, which needs a skin > 0")
@@ -708,8 +746,9 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
 
         scale = rhs_scale(ps, system, jnp.linalg.norm(v_tilde, axis=-1) + jnp.linalg.norm(v, axis=-1))
 
-        def solver_for(ps):
+        def solver_for(ps, loose=1.0):
             diagonal = ps.jacobi_diagonal()
+            solver_here = slv.loosened(loose)
             # P^{n+1/2} = 0 on unknowns without a constraint (free surface): a Dirichlet value
             known = jnp.where(ps.unknown & ~ps.constrained, -p_old, 0.0)
             # no Dirichlet value anywhere (periodic box, closed cavity): the pressure's constant is free
@@ -725,7 +764,7 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
                 mean = jnp.sum(jnp.where(ps.constrained, rhs, 0.0)) / n_constrained
                 rhs = jnp.where(no_dirichlet & ps.constrained, rhs - mean, rhs)
                 if guess is None:
-                    return solve_with(ps, slv, diagonal, rhs, scale, deferred=deferred)
+                    return solve_with(ps, solver_here, diagonal, rhs, scale, deferred=deferred)
                 # start from `guess` (only the physical rhs has its mean removed: the solution does not depend
                 # on the start). The tolerance is relative to the whole system's rhs, |A x - b| <= tol |b|:
                 # relative to the change's rhs b - A guess, which a good guess makes round-off, float32 cannot
@@ -740,7 +779,8 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
                 # t = 0.5 s, 2026-12-24), so that cause is not established (the two trajectories' states also
                 # differ in what a step costs: 4 against 8 applications a solve at t = 0.31 s, either code)
                 whole = jnp.linalg.norm(jnp.where(diagonal > 0, rhs, 0.0))
-                return solve_with(ps, slv, diagonal, rhs, jnp.maximum(scale, whole), guess=guess, deferred=deferred)
+                return solve_with(ps, solver_here, diagonal, rhs, jnp.maximum(scale, whole), guess=guess,
+                                  deferred=deferred)
 
             return known, no_dirichlet, solve
 
@@ -755,12 +795,17 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
                 rhs = rhs + (1.0 + theta) * density_feedback / dt * ps.restrict(ps.weight * err)
             return rhs
 
-        def velocity_increment(ps, rhs, deferred=False):
-            """The solve of eq. (41) for the constrained set of ``ps``; ``deferred``: its SolveInfo as a function."""
-            known, no_dirichlet, solve = solver_for(ps)
+        def velocity_increment(ps, rhs, deferred=False, loose=1.0, start=None):
+            """The solve of eq. (41) for the constrained set of ``ps``; ``deferred``: its SolveInfo as a function;
+            ``loose``: a factor on the solver's tolerance; ``start``: where CG begins (a solution of this system
+            to go on from), else the form's own start (below)."""
+            known, no_dirichlet, solve = solver_for(ps, loose)
             if incremental:
                 rhs = rhs - ps.apply_from(known)
-                y, info = solve(rhs, deferred=deferred)
+                y, info = solve(rhs, deferred=deferred, guess=None if start is None else start - known)
+                return y + known, info, no_dirichlet
+            if start is not None:
+                y, info = solve(rhs, guess=start, deferred=deferred)
                 return y + known, info, no_dirichlet
             # Chorin's form drops P^{n-1/2}, so its Dirichlet values are all zero (nothing to move to the rhs).
             # The whole pressure: CG starts from the last step's (P^{n-1/2} = that step's dP; solve_with keeps
@@ -781,8 +826,16 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
             unilateral = wall_contact == "unilateral"
             # unilateral: the first solve's SolveInfo is computed only where it is kept, no wall released (its true
             # residual is an application of A, and most steps release some walls and solve again)
-            dp, info, no_dirichlet = velocity_increment(ps, rhs, deferred=unilateral)
-            if unilateral:
+            # unilateral, release_tolerance > 1: the first solve only decides which walls pull, at a looser
+            # tolerance; the step's pressure is always a second solve at the solver's own ("Unilateral walls")
+            loose = release_tolerance if unilateral else 1.0
+            dp, info, no_dirichlet = velocity_increment(ps, rhs, deferred=unilateral, loose=loose)
+            if unilateral and loose != 1.0:
+                release, ps_released = release_pulling_walls(ps, dp)
+                first = dp
+                dp, info, no_dirichlet = jax.lax.cond(jnp.any(release), lambda: velocity_increment(ps_released, rhs),
+                                                      lambda: velocity_increment(ps, rhs, start=first))
+            elif unilateral:
                 # the released walls' system is solved again (release_pulling_walls)
                 release, ps_released = release_pulling_walls(ps, dp)
                 # the second solve reuses the first one's rhs (the same vector) but not its solution as a
