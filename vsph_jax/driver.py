@@ -680,7 +680,8 @@ def simulate(
             if on_chunk is not None:
                 on_chunk({**entry, "volume_initial": counters["volume_initial"]})
             if bar is not None:
-                bar.update(float(state.time) - bar.n)
+                # the time summed in float32 can end a hair past t_end: the bar stops at its total (tqdm warns past it)
+                bar.update(min(float(state.time), t_end) - bar.n)
                 bar.set_postfix_str(f"{counters['steps'] / max(timing['run'], 1e-9):.0f} steps/s, "
                                     f"max|v|={summary_chunk['max_speed']:.3g}")
             if (k + 1) % chunks_per_frame == 0:
