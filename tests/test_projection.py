@@ -322,8 +322,9 @@ def test_unilateral_walls_release_the_pulling_walls(constraint):
 def test_unilateral_first_solve_computes_its_info_only_where_kept():
     """The unilateral walls' first solve hands its SolveInfo on as a function (LinearSolver.solve_deferred), called
     only where it is kept: never with ``release_tolerance`` > 1 (the default: every step solves again), only where no
-    wall was released with 1; its true residual (an application of A) is not computed where it is not kept. Against the same solver computing it at once (20 steps of the falling column, float64): the same
-    states bit for bit, and fewer applications, at most one a step."""
+    wall was released with 1; its true residual (an application of A) is not computed where it is not kept. Against
+    the same solver computing it at once (20 steps of the falling column, float64): the same states bit for bit, and
+    fewer applications, at most one a step."""
     scene = dataclasses.replace(scenes.preset("dam_break"), dx=0.1)
     setup = scenes.build(scene, dtype=jnp.float64, method="isph")
     system, dt = setup.system, jnp.asarray(setup.dt)

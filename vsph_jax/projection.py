@@ -746,16 +746,17 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
 
         scale = rhs_scale(ps, system, jnp.linalg.norm(v_tilde, axis=-1) + jnp.linalg.norm(v, axis=-1))
 
-        def solver_for(ps, loose=1.0):
+        def solver_for(ps):
             diagonal = ps.jacobi_diagonal()
-            solver_here = slv.loosened(loose)
             # P^{n+1/2} = 0 on unknowns without a constraint (free surface): a Dirichlet value
             known = jnp.where(ps.unknown & ~ps.constrained, -p_old, 0.0)
             # no Dirichlet value anywhere (periodic box, closed cavity): the pressure's constant is free
             no_dirichlet = ~jnp.any(ps.unknown & ~ps.constrained)
             n_constrained = jnp.maximum(jnp.sum(ps.constrained), 1)
 
-            def solve(rhs, guess=None, deferred=False):
+            def solve(rhs, guess=None, deferred=False, loose=1.0):
+                # ``loose``: a factor on the solver's tolerance (the unilateral walls' first solve)
+                solver_here = slv.loosened(loose)
                 # No Dirichlet value (periodic box, closed channel): a uniform pressure exerts no force, so
                 # A is (nearly) singular along the constant and the system is consistent only for a rhs
                 # orthogonal to it (the rhs's mean is the rate of the total SPH volume, round-off and
@@ -795,24 +796,31 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
                 rhs = rhs + (1.0 + theta) * density_feedback / dt * ps.restrict(ps.weight * err)
             return rhs
 
-        def velocity_increment(ps, rhs, deferred=False, loose=1.0, start=None):
-            """The solve of eq. (41) for the constrained set of ``ps``; ``deferred``: its SolveInfo as a function;
-            ``loose``: a factor on the solver's tolerance; ``start``: where CG begins (a solution of this system
-            to go on from), else the form's own start (below)."""
-            known, no_dirichlet, solve = solver_for(ps, loose)
+        def velocity_increment(ps, rhs):
+            """The solve of eq. (41) for the constrained set of ``ps``, as a function ``increment(deferred=False,
+            loose=1.0, start=None) -> (dP, info, no_dirichlet)``: ``deferred``, its SolveInfo as a function;
+            ``loose``, a factor on the solver's tolerance; ``start``, a solution of this system to go on from (else
+            the form's own start, below). The system's preparation (its Dirichlet values moved to the rhs: an
+            application of A in the incremental form) is made once, for every solve of it."""
+            known, no_dirichlet, solve = solver_for(ps)
             if incremental:
                 rhs = rhs - ps.apply_from(known)
-                y, info = solve(rhs, deferred=deferred, guess=None if start is None else start - known)
+
+            def increment(deferred=False, loose=1.0, start=None):
+                if start is not None:
+                    guess = start - known
+                elif incremental:
+                    guess = None
+                else:
+                    # Chorin's form drops P^{n-1/2}, so its Dirichlet values are all zero (nothing to move to the
+                    # rhs). The whole pressure: CG starts from the last step's (P^{n-1/2} = that step's dP;
+                    # solve_with keeps it on the constrained unknowns); from zero, float32 CG stalled at 1.01e-3 >
+                    # tol on the 4,851-particle dam break (the whole hydrostatic pressure each step)
+                    guess = state.pressure_half
+                y, info = solve(rhs, guess=guess, deferred=deferred, loose=loose)
                 return y + known, info, no_dirichlet
-            if start is not None:
-                y, info = solve(rhs, guess=start, deferred=deferred)
-                return y + known, info, no_dirichlet
-            # Chorin's form drops P^{n-1/2}, so its Dirichlet values are all zero (nothing to move to the rhs).
-            # The whole pressure: CG starts from the last step's (P^{n-1/2} = that step's dP; solve_with keeps
-            # it on the constrained unknowns); from zero, float32 CG stalled at 1.01e-3 > tol on the
-            # 4,851-particle dam break (the whole hydrostatic pressure each step)
-            y, info = solve(rhs, guess=state.pressure_half, deferred=deferred)
-            return y + known, info, no_dirichlet
+
+            return increment
 
         def release_pulling_walls(ps, dp):
             """Unilateral walls: a wall may push but not pull. Wall unknowns whose P^{n+1/2} = P^{n-1/2} + dP
@@ -825,17 +833,13 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
             rhs = constraint_rhs()
             unilateral = wall_contact == "unilateral"
             # unilateral: the first solve's SolveInfo is computed only where it is kept, no wall released (its true
-            # residual is an application of A, and most steps release some walls and solve again)
-            # unilateral, release_tolerance > 1: the first solve only decides which walls pull, at a looser
-            # tolerance; the step's pressure is always a second solve at the solver's own ("Unilateral walls")
+            # residual is an application of A, and most steps release some walls and solve again); with
+            # release_tolerance > 1 the first solve only decides which walls pull, at a looser tolerance, and the
+            # step's pressure is always a second solve at the solver's own ("Unilateral walls")
             loose = release_tolerance if unilateral else 1.0
-            dp, info, no_dirichlet = velocity_increment(ps, rhs, deferred=unilateral, loose=loose)
-            if unilateral and loose != 1.0:
-                release, ps_released = release_pulling_walls(ps, dp)
-                first = dp
-                dp, info, no_dirichlet = jax.lax.cond(jnp.any(release), lambda: velocity_increment(ps_released, rhs),
-                                                      lambda: velocity_increment(ps, rhs, start=first))
-            elif unilateral:
+            increment = velocity_increment(ps, rhs)
+            dp, info, no_dirichlet = increment(deferred=unilateral, loose=loose)
+            if unilateral:
                 # the released walls' system is solved again (release_pulling_walls)
                 release, ps_released = release_pulling_walls(ps, dp)
                 # the second solve reuses the first one's rhs (the same vector) but not its solution as a
@@ -854,8 +858,11 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
                 # asking the second solve for a tenth of its own starting residual as well cost more applications
                 # than this cold start (17-28 a step); in float64 at tol 1e-6 the start made no difference (22
                 # against 22 applications at step 11 of the falling column, dx = a/10). Not adopted.
-                dp, info, no_dirichlet = jax.lax.cond(jnp.any(release), lambda: velocity_increment(ps_released, rhs),
-                                                      lambda: (dp, info(), no_dirichlet))
+                first = dp
+                kept = ((lambda: increment(start=first)) if loose != 1.0  # the same system, to the full tolerance
+                        else (lambda: (first, info(), no_dirichlet)))
+                dp, info, no_dirichlet = jax.lax.cond(jnp.any(release), lambda: velocity_increment(ps_released, rhs)(),
+                                                      kept)
         else:
             known, no_dirichlet, solve = solver_for(ps)
             rho0 = system.model.rest_density
