@@ -2,8 +2,9 @@
 
 For a Taylor-Green box (explicit scheme, float64) and a few step counts n: the run time of the
 jitted forward rollout, of the jitted gradient of a loss of it (Plain and Checkpointed.sqrt(), each
-with the explicit step's two reverse-mode adjoints, ``autodiff`` and ``symmetric``; for the projection
-also Checkpointed.sqrt(save_solves=True), ``checkpointed_solves``), and
+with the explicit step's two reverse-mode adjoints, ``autodiff`` and ``symmetric``, and with the symmetric
+adjoint also Checkpointed.sqrt(save_forces=True), ``checkpointed_forces``; for the projection also
+Checkpointed.sqrt(save_solves=True), ``checkpointed_solves``), and
 XLA's temporary-buffer size of each compiled function (``compiled.memory_analysis()``: the peak
 working memory XLA plans for, the quantity checkpointing reduces). Writes
 examples/results/bench_gradient.json and bench_gradient.png (bench_gradient[_isph][_side<S>].* with
@@ -35,7 +36,7 @@ from vsph_jax.projection import ConjugateGradient  # noqa: E402
 
 
 VARIANTS = (("autodiff", "plain"), ("autodiff", "checkpointed"), ("symmetric", "plain"),
-            ("symmetric", "checkpointed"))
+            ("symmetric", "checkpointed"), ("symmetric", "checkpointed_forces"))
 
 
 def paired_ratios(fwd, grads, inputs, repeats):
@@ -90,7 +91,8 @@ def main(argv=None):
         init_fn, step_fn = make_step("isph", search, options)
         variants, steppers = VARIANTS[:2] + (("autodiff", "checkpointed_solves"),), {"autodiff": step_fn}
     strategies = {"plain": rollout.Plain(), "checkpointed": rollout.Checkpointed.sqrt(),
-                  "checkpointed_solves": rollout.Checkpointed.sqrt(save_solves=True)}
+                  "checkpointed_solves": rollout.Checkpointed.sqrt(save_solves=True),
+                  "checkpointed_forces": rollout.Checkpointed.sqrt(save_forces=True)}
 
     def loss_of(step_fn, n, strategy):
         roll = rollout.rollout(step_fn, n, observe=lambda s, sy: jnp.sum(s.velocity**2), every=1, gradient=strategy,
@@ -142,6 +144,7 @@ def main(argv=None):
     fig, (a, b) = plt.subplots(1, 2, figsize=(10, 4))
     for adjoint, name in variants:
         key, style = f"{adjoint}_{name}", ("s--" if adjoint == "symmetric" else "^-." if name.endswith("solves") else "o-")
+        style = "d-" if name.endswith("forces") else style
         a.plot(n, [r[f"{key}_ratio"] for r in rows], style, label=f"{name}, {adjoint} adjoint")
         b.loglog(n, [r[f"{key}_temp_mb"] for r in rows], style, label=f"{name}, {adjoint} adjoint")
     b.loglog(n, [r["forward_temp_mb"] for r in rows], "k:", label="forward")

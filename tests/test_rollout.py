@@ -185,6 +185,37 @@ def test_checkpointed_equals_plain(problems):
             break  # the sqrt schedule for 20 steps / every 5 is block 5: checked on isph below
 
 
+def test_checkpointed_saved_forces(problems):
+    """``Checkpointed(save_forces=True)`` with the explicit step's symmetric adjoint gives the gradient of
+    the plain rollout (to the symmetric adjoint's agreement with the default one, test below), with
+    less work than the same blocks recomputing their forces: XLA's flop count of the two compiled
+    gradients as lowered, where the kept forces and densities replace the recomputed force pass (with the
+    policy unapplied the counts would be equal; measured 0.82 of the other's)."""
+    prob = get_problem(problems, "wcsph")
+    _, sym_step = make_step("wcsph", prob.search, adjoint="symmetric")
+    compiled = {}
+    for save in (True, False):
+        ck = rollout.rollout(sym_step, N_STEPS, observe=observe, every=EVERY,
+                             gradient=rollout.Checkpointed(block=10, save_forces=save))
+
+        def loss(values, ck=ck):
+            state, system = inverse.apply(prob.params, values, prob.state, prob.system)
+            return loss_of(ck(state, prob.nbrs, system, prob.dt))
+
+        compiled[save] = jax.jit(jax.grad(loss)).lower(prob.values)
+    grad, reference = compiled[True].compile()(prob.values), prob.grad(prob.values)
+    for key in prob.params:
+        scale = float(jnp.max(jnp.abs(reference[key])))
+        assert scale > 0, key
+        np.testing.assert_allclose(grad[key], reference[key], rtol=1e-9, atol=1e-10 * scale, err_msg=key)
+    flops = {}
+    for save, c in compiled.items():
+        cost = c.cost_analysis()
+        flops[save] = float((cost[0] if isinstance(cost, (list, tuple)) else cost)["flops"])
+    print("gradient flops, forces saved / recomputed:", flops[True], flops[False])
+    assert flops[True] < 0.95 * flops[False], flops
+
+
 def observe_pressure(state, system):
     """:func:`observe` and the mean fluid pressure (a loss that reads the densities)."""
     fluid = system.particles.fluid
@@ -365,6 +396,8 @@ def test_rollout_argument_errors(problems):
         rollout.rollout(prob.step_fn, 20, every=5, gradient=rollout.Checkpointed(block=7))
     with pytest.raises(ValueError, match="block"):
         rollout.Checkpointed(block=0)
+    with pytest.raises(ValueError, match="save_forces=1"):
+        rollout.Checkpointed(save_forces=1)
     with pytest.raises(ValueError, match="BulkModulus"):
         inverse.BulkModulus().get(None, get_problem(problems, "isph").system)
     with pytest.raises(ValueError, match="batch size 3"):

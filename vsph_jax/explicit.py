@@ -83,6 +83,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+from jax.ad_checkpoint import checkpoint_name
 
 from .diagnostics import step_stats
 from .lagrangian import (System, density, dissipation_of_geometry, kinetic_energy, lagrangian_and_geometry,
@@ -183,6 +184,8 @@ def central_difference(neighbor: NeighborSearch, adjoint: str = "autodiff"):
 
         force, rho = (_symmetric_force((x, v, system), pairs) if adjoint == "symmetric"
                       else _force_value(x, v, system, pairs))
+        # named for rollout.Checkpointed(save_forces=True), which keeps them instead of recomputing them
+        force, rho = checkpoint_name(force, "force"), checkpoint_name(rho, "density")
 
         fluid = particles.fluid[:, None]
         inv_m = 1.0 / particles.mass[:, None]

@@ -18,7 +18,9 @@ Contract:
       backward pass stores the state at the start of each block and recomputes one block at a
       time). With :math:`n` steps and block :math:`k` the stored residuals are
       :math:`O(n/k + k)` step-equivalents, minimal at :math:`k = \sqrt n`
-      (:meth:`Checkpointed.sqrt`); the price is one extra forward pass. Both give the same
+      (:meth:`Checkpointed.sqrt`); the price is one extra forward pass, less where a policy keeps
+      each step's costly values (``save_solves``: the projection's CG solutions; ``save_forces``: the
+      explicit step's forces and densities) at N numbers a value and step. All give the same
       gradient to round-off (``tests/test_rollout.py``).
 
 How gradients treat the discrete parts of a step:
@@ -105,10 +107,22 @@ class Plain(GradientStrategy):
         return block_fn
 
 
+FORCE_NAMES = ("force", "density")  # what the explicit step names for Checkpointed(save_forces=True)
+
+
 def _save_linear_solves(prim, *_, **__) -> bool:
     """``jax.checkpoint`` policy: keep the outputs of linear solves (``lax.custom_linear_solve``,
     which ``jax.scipy.sparse.linalg.cg`` is), recompute everything else."""
     return prim.name == "custom_linear_solve"
+
+
+def _policy(save_solves: bool, save_forces: bool):
+    """The ``jax.checkpoint`` policy of :class:`Checkpointed`: keep the linear solves' outputs and/or the
+    values the explicit step names ``force`` and ``density`` (``jax.ad_checkpoint.checkpoint_name``)."""
+    forces = jax.checkpoint_policies.save_only_these_names(*FORCE_NAMES)
+    if save_solves and save_forces:
+        return jax.checkpoint_policies.save_from_both_policies(_save_linear_solves, forces)
+    return _save_linear_solves if save_solves else forces
 
 
 class Checkpointed(GradientStrategy):
@@ -123,19 +137,32 @@ class Checkpointed(GradientStrategy):
     The memory then has a linear part too, one pressure field per solve and step (N numbers, against
     the dozens of per-pair arrays a plain step stores). Same gradient (``tests/test_rollout.py``);
     forward mode is unaffected. Measured in ``examples/bench_gradient.py --method isph``.
+
+    ``save_forces=True`` (the explicit step) keeps each step's force and densities from the forward
+    pass (the values :func:`~vsph_jax.explicit.central_difference` names ``force`` and ``density``):
+    the recomputed block then advances its states by the saved forces, a few element-wise operations
+    and the neighbour update a step, instead of a force evaluation. With the symmetric adjoint, whose
+    backward step starts from the step's inputs alone, no force pass is then recomputed; the
+    autodiff adjoint still recomputes its force pass's intermediates for its transpose. Linear part:
+    N (d + 1) numbers a step (the plain symmetric rollout stores the states and the pair lists).
+    Measured in ``examples/bench_gradient.py``.
     """
 
     block: int | None = eqx.field(static=True, default=None)
     save_solves: bool = eqx.field(static=True, default=False)
+    save_forces: bool = eqx.field(static=True, default=False)
 
     def __check_init__(self):
         if self.block is not None and (isinstance(self.block, bool) or not isinstance(self.block, int)
                                        or self.block < 1):
             raise ValueError(f"Checkpointed.block must be a positive integer or None, got block={self.block!r}")
+        for name in ("save_solves", "save_forces"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"Checkpointed.{name} must be True or False, got {name}={getattr(self, name)!r}")
 
     @classmethod
-    def sqrt(cls, save_solves: bool = False) -> "Checkpointed":
-        return cls(block=None, save_solves=save_solves)
+    def sqrt(cls, save_solves: bool = False, save_forces: bool = False) -> "Checkpointed":
+        return cls(block=None, save_solves=save_solves, save_forces=save_forces)
 
     def block_length(self, n_steps, every):
         if self.block is not None:
@@ -149,7 +176,9 @@ class Checkpointed(GradientStrategy):
         return best * every
 
     def wrap(self, block_fn):
-        return jax.checkpoint(block_fn, policy=_save_linear_solves if self.save_solves else None)
+        if not (self.save_solves or self.save_forces):
+            return jax.checkpoint(block_fn)
+        return jax.checkpoint(block_fn, policy=_policy(self.save_solves, self.save_forces))
 
 
 # ------------------------------------------------------------------------- rollout
