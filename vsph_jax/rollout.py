@@ -211,6 +211,25 @@ class Trajectory(eqx.Module):
         return jnp.any(self.stats.solver_failed)
 
 
+@jax.custom_jvp
+def _opaque(tree):
+    """``tree`` behind ``lax.optimization_barrier``: the same values, which XLA may no longer treat as the
+    compile-time constants they are when a caller closes over its system (a loss of a few parameters over a
+    fixed scene). Measured (Taylor-Green 20 x 20, explicit, float64, one process, 15 paired rounds): XLA then
+    specialised the steps of a nested scan (the checkpointed rollout's blocks) to those constants and ran
+    them 12-17 % slower than the same steps in a flat scan; behind the barrier 2-4 %, and the explicit step's
+    checkpointed gradient cost 0.2-0.4 forward rollouts less (the projection's: no change beyond the runs'
+    spread; README, "Gradient cost and memory"). Its derivative is the
+    identity (JAX's own rule for the barrier instantiates every zero tangent, integer leaves included, which
+    equinox's custom_vjp then refuses)."""
+    return jax.lax.optimization_barrier(tree)
+
+
+@_opaque.defjvp
+def _opaque_jvp(primals, tangents):
+    return _opaque(primals[0]), tangents[0]
+
+
 def _default_observe(state: State, system: System):
     return state
 
@@ -252,6 +271,7 @@ def rollout(step_fn: Callable, n_steps: int, observe: Callable | None = None, ev
     n_blocks = n_steps // block
 
     def rollout_fn(state: State, nbrs: NeighborList, system: System, dt) -> Trajectory:
+        system = _opaque(system)  # not constants to XLA: see _opaque
         init_residual = jnp.zeros((), state.position.dtype)
         if init_fn is not None:
             state, info = init_fn(state, nbrs, system, dt)
