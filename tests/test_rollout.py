@@ -188,9 +188,9 @@ def test_checkpointed_equals_plain(problems):
 def test_checkpointed_saved_forces(problems):
     """``Checkpointed(save_forces=True)`` with the explicit step's symmetric adjoint gives the gradient of
     the plain rollout (to the symmetric adjoint's agreement with the default one, test below), with
-    less work than the same blocks recomputing their forces: XLA's flop count of the two compiled
-    gradients as lowered, where the kept forces and densities replace the recomputed force pass (with the
-    policy unapplied the counts would be equal; measured 0.82 of the other's)."""
+    less work than the same blocks recomputing their forces: XLA's flop count of the two gradients as
+    lowered (before XLA's own optimisations), where the kept forces and densities replace the recomputed
+    force pass (with the policy unapplied the counts would be equal; measured 0.82 of the other's)."""
     prob = get_problem(problems, "wcsph")
     _, sym_step = make_step("wcsph", prob.search, adjoint="symmetric")
     compiled = {}

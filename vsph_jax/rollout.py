@@ -215,19 +215,22 @@ class Trajectory(eqx.Module):
 def _opaque(tree):
     """``tree`` behind ``lax.optimization_barrier``: the same values, which XLA may no longer treat as the
     compile-time constants they are when a caller closes over its system (a loss of a few parameters over a
-    fixed scene). Measured (Taylor-Green 20 x 20, explicit, float64, one process, 15 paired rounds): XLA then
-    specialised the steps of a nested scan (the checkpointed rollout's blocks) to those constants and ran
-    them 12-17 % slower than the same steps in a flat scan; behind the barrier 2-4 %, and the explicit step's
-    checkpointed gradient cost 0.2-0.4 forward rollouts less (the projection's: no change beyond the runs'
-    spread; README, "Gradient cost and memory"). Its derivative is the
-    identity (JAX's own rule for the barrier instantiates every zero tangent, integer leaves included, which
-    equinox's custom_vjp then refuses)."""
+    fixed scene). Measured (Taylor-Green 20 x 20, explicit, float64, one process, 15 paired rounds): XLA
+    specialised the steps of a nested scan (the checkpointed rollout's blocks) to those constants and ran them
+    12-17 % slower than the same steps in a flat scan, 2-4 % behind the barrier. Used for nested scans only: on
+    gradients the effect was within this machine's spread (README, "Gradient cost and memory"), and a flat
+    scan (``Plain`` saving every step) keeps what XLA makes of the constants. Its derivative is the
+    identity, zero tangents kept symbolic: JAX's own rule for the barrier
+    instantiates every zero tangent, integer leaves included (equinox's custom_vjp then refuses them), so the
+    leaves nobody differentiates would be carried through every step's tangent and cotangent."""
     return jax.lax.optimization_barrier(tree)
 
 
-@_opaque.defjvp
 def _opaque_jvp(primals, tangents):
     return _opaque(primals[0]), tangents[0]
+
+
+_opaque.defjvp(_opaque_jvp, symbolic_zeros=True)
 
 
 def _default_observe(state: State, system: System):
@@ -269,9 +272,11 @@ def rollout(step_fn: Callable, n_steps: int, observe: Callable | None = None, ev
     block = gradient.block_length(n_steps, every)
     saves_per_block = block // every
     n_blocks = n_steps // block
+    nested = block > 1  # the step inside an inner scan of more than one step (the outer scan's length aside)
 
     def rollout_fn(state: State, nbrs: NeighborList, system: System, dt) -> Trajectory:
-        system = _opaque(system)  # not constants to XLA: see _opaque
+        if nested:  # the system not constants to XLA (see _opaque)
+            system = _opaque(system)
         init_residual = jnp.zeros((), state.position.dtype)
         if init_fn is not None:
             state, info = init_fn(state, nbrs, system, dt)
