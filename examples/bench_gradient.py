@@ -143,8 +143,9 @@ def main(argv=None):
     n = [r["steps"] for r in rows]
     fig, (a, b) = plt.subplots(1, 2, figsize=(10, 4))
     for adjoint, name in variants:
-        key, style = f"{adjoint}_{name}", ("s--" if adjoint == "symmetric" else "^-." if name.endswith("solves") else "o-")
-        style = "d-" if name.endswith("forces") else style
+        key = f"{adjoint}_{name}"
+        style = ("d-" if name.endswith("forces") else "s--" if adjoint == "symmetric"
+                 else "^-." if name.endswith("solves") else "o-")
         a.plot(n, [r[f"{key}_ratio"] for r in rows], style, label=f"{name}, {adjoint} adjoint")
         b.loglog(n, [r[f"{key}_temp_mb"] for r in rows], style, label=f"{name}, {adjoint} adjoint")
     b.loglog(n, [r["forward_temp_mb"] for r in rows], "k:", label="forward")

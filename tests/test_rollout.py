@@ -193,7 +193,7 @@ def test_checkpointed_saved_forces(problems):
     force pass (with the policy unapplied the counts would be equal; measured 0.82 of the other's)."""
     prob = get_problem(problems, "wcsph")
     _, sym_step = make_step("wcsph", prob.search, adjoint="symmetric")
-    compiled = {}
+    lowered = {}
     for save in (True, False):
         ck = rollout.rollout(sym_step, N_STEPS, observe=observe, every=EVERY,
                              gradient=rollout.Checkpointed(block=10, save_forces=save))
@@ -202,14 +202,14 @@ def test_checkpointed_saved_forces(problems):
             state, system = inverse.apply(prob.params, values, prob.state, prob.system)
             return loss_of(ck(state, prob.nbrs, system, prob.dt))
 
-        compiled[save] = jax.jit(jax.grad(loss)).lower(prob.values)
-    grad, reference = compiled[True].compile()(prob.values), prob.grad(prob.values)
+        lowered[save] = jax.jit(jax.grad(loss)).lower(prob.values)
+    grad, reference = lowered[True].compile()(prob.values), prob.grad(prob.values)
     for key in prob.params:
         scale = float(jnp.max(jnp.abs(reference[key])))
         assert scale > 0, key
         np.testing.assert_allclose(grad[key], reference[key], rtol=1e-9, atol=1e-10 * scale, err_msg=key)
     flops = {}
-    for save, c in compiled.items():
+    for save, c in lowered.items():
         cost = c.cost_analysis()
         flops[save] = float((cost[0] if isinstance(cost, (list, tuple)) else cost)["flops"])
     print("gradient flops, forces saved / recomputed:", flops[True], flops[False])

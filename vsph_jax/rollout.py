@@ -118,11 +118,14 @@ def _save_linear_solves(prim, *_, **__) -> bool:
 
 def _policy(save_solves: bool, save_forces: bool):
     """The ``jax.checkpoint`` policy of :class:`Checkpointed`: keep the linear solves' outputs and/or the
-    values the explicit step names ``force`` and ``density`` (``jax.ad_checkpoint.checkpoint_name``)."""
+    values the explicit step names ``force`` and ``density`` (``jax.ad_checkpoint.checkpoint_name``); None
+    (JAX's default: nothing kept, everything recomputed) for neither."""
     forces = jax.checkpoint_policies.save_only_these_names(*FORCE_NAMES)
     if save_solves and save_forces:
         return jax.checkpoint_policies.save_from_both_policies(_save_linear_solves, forces)
-    return _save_linear_solves if save_solves else forces
+    if save_solves or save_forces:
+        return _save_linear_solves if save_solves else forces
+    return None
 
 
 class Checkpointed(GradientStrategy):
@@ -176,8 +179,6 @@ class Checkpointed(GradientStrategy):
         return best * every
 
     def wrap(self, block_fn):
-        if not (self.save_solves or self.save_forces):
-            return jax.checkpoint(block_fn)
         return jax.checkpoint(block_fn, policy=_policy(self.save_solves, self.save_forces))
 
 
@@ -217,9 +218,11 @@ def _opaque(tree):
     compile-time constants they are when a caller closes over its system (a loss of a few parameters over a
     fixed scene). Measured (Taylor-Green 20 x 20, explicit, float64, one process, 15 paired rounds): XLA
     specialised the steps of a nested scan (the checkpointed rollout's blocks) to those constants and ran them
-    12-17 % slower than the same steps in a flat scan, 2-4 % behind the barrier. Used for nested scans only: on
-    gradients the effect was within this machine's spread (README, "Gradient cost and memory"), and a flat
-    scan (``Plain`` saving every step) keeps what XLA makes of the constants. Its derivative is the
+    12-17 % slower than the same steps in a flat scan, 2-4 % behind the barrier. Used where the step runs in
+    an inner scan only: there ``Plain`` saving every 10 steps took 2.70 / 2.56 forward rollouts for a gradient
+    at 100 / 200 steps against 2.96 / 2.65 without it, checkpointed gradients moved within this machine's
+    spread, and in a flat scan (``Plain`` saving every step) the plain gradient was slower behind it (README,
+    "Gradient cost and memory"), so a flat scan keeps what XLA makes of the constants. Its derivative is the
     identity, zero tangents kept symbolic: JAX's own rule for the barrier
     instantiates every zero tangent, integer leaves included (equinox's custom_vjp then refuses them), so the
     leaves nobody differentiates would be carried through every step's tangent and cotangent."""
