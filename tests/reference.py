@@ -78,3 +78,17 @@ def monaghan_force(pos, vel, mass, rho, h, alpha, c0, lengths, active_pairs):
     pi_ab = np.where(active_pairs, pi_ab, 0.0)
     g = grad_w(d, h, dim)
     return -np.einsum("ab,abk->ak", mass[:, None] * mass[None, :] * pi_ab, g)
+
+
+def hyperviscous_force(pos, vel, mass, rho, h, nu4, lengths, fluid):
+    """-nu_4 L^T M L v per component: L the matrix of Morris's Laplacian over fluid-fluid pairs,
+    L_ab = (m_b/rho_b) F_ab (a != b), L_aa = -sum_b L_ab, F_ab = -2 r W'(r) / (r^2 + 0.01 h^2); M the fluid masses."""
+    dim = pos.shape[1]
+    d = displacements(pos, lengths)
+    r = np.linalg.norm(d, axis=-1)
+    f = -2.0 * r * cubic_spline_dwdr(r, h, dim) / (r**2 + 0.01 * h**2)
+    both = fluid[:, None] & fluid[None, :] & ~np.eye(len(pos), dtype=bool)
+    lap = np.where(both, f * (mass / rho)[None, :], 0.0)
+    lap -= np.diag(lap.sum(axis=1))
+    m = np.where(fluid, mass, 0.0)
+    return -nu4 * lap.T @ (m[:, None] * (lap @ vel))

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from vsph_jax import scenes
-from vsph_jax.lagrangian import (ArtificialViscosity, MorrisViscosity, potential_energy, pressure,
+from vsph_jax.lagrangian import (ArtificialViscosity, Hyperviscosity, MorrisViscosity, potential_energy, pressure,
                                  rayleigh_dissipation, volumetric_energy)
 from vsph_jax.neighbors import neighbor_search, pairs_of
 from vsph_jax.particles import FLUID
@@ -93,6 +93,32 @@ def test_viscous_forces_equal_morris_and_monaghan(case):
         expected += reference.monaghan_force(pos, vel, mass, rho_np, h, alpha, c0, lengths, any_fluid)
         scale = np.abs(expected[fluid]).max()
         np.testing.assert_allclose(np.asarray(force)[fluid], expected[fluid], rtol=0, atol=1e-10 * scale)
+
+
+def test_hyperviscous_force_equals_its_matrix_form(case):
+    """The hyperviscous force by jax.grad of its Rayleigh function equals -nu_4 L^T M L v with L Morris's Laplacian
+    assembled pair by pair (tests/reference.py); it dissipates (v . F = -2R < 0) and its fluid forces sum to zero."""
+    name, setup, state, pairs = case
+    system = setup.system
+    nu4 = 3e-3 * float(system.model.h) ** 4  # any positive number: the check is linear in it
+    terms = (Hyperviscosity(coefficient=jnp.asarray(nu4)),)
+    sys2 = dataclasses.replace(system, model=dataclasses.replace(system.model, dissipation=terms))
+    x = state.position
+    v = state.velocity + jax.random.normal(jax.random.PRNGKey(3), x.shape)  # a rough field: the term's target
+    fluid = np.asarray(system.particles.kind) == FLUID
+    v = jnp.where(jnp.asarray(fluid)[:, None], v, 0.0)
+    rho, r4, force = jax.jit(lambda x, v, sys2: (lambda rho: (
+        rho, rayleigh_dissipation(x, v, sys2, pairs, rho),
+        -jax.grad(rayleigh_dissipation, argnums=1)(x, v, sys2, pairs, rho)))(potential_energy(x, sys2, pairs)[1]))(
+        x, v, sys2)
+    expected = reference.hyperviscous_force(np.asarray(x), np.asarray(v), np.asarray(system.particles.mass),
+                                            np.asarray(rho), float(system.model.h), nu4, _lengths(setup.scene), fluid)
+    scale = np.abs(expected[fluid]).max()
+    assert scale > 0
+    np.testing.assert_allclose(np.asarray(force)[fluid], expected[fluid], rtol=0, atol=1e-10 * scale)
+    assert float(r4) > 0
+    np.testing.assert_allclose(float(jnp.sum(v * force)), -2.0 * float(r4), rtol=1e-10)
+    assert np.abs(np.asarray(force)[fluid].sum(axis=0)).max() < 1e-10 * np.abs(np.asarray(force)).sum()
 
 
 @pytest.mark.parametrize("name", ["poiseuille", "cavity_re100"])

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from vsph_jax import driver, scenes
-from vsph_jax.lagrangian import discrete_lagrangian_fractional, pressure_energy
+from vsph_jax.lagrangian import discrete_lagrangian_fractional, pressure_energy, rayleigh_dissipation
 from vsph_jax.neighbors import make_space, neighbor_search, overflow_reason, pairs_of
 from vsph_jax.particles import FLUID
 from vsph_jax.projection import (ConjugateGradient, DenseSolve, fractional_step, pressure_system, step_pairs,
@@ -724,3 +724,39 @@ def test_position_level_newton_converges():
     assert float(jnp.max(jnp.abs(finals[0].position - finals[1].position))) < 1e-6 * scene.dx
     p_scale = float(jnp.max(jnp.abs(finals[1].pressure)))
     assert float(jnp.max(jnp.abs(finals[0].pressure - finals[1].pressure))) < 1e-5 * p_scale
+
+
+def test_hyperviscosity_is_a_step_of_its_own_after_the_correction():
+    """With a Hyperviscosity term (a scene's ``hyperviscosity``) the projection's step moves the particles as the
+    same step without it does (the predictor leaves the term out) and then damps the velocity it carries:
+    v^{n+1/2} - dt M^{-1} dR_4/dv (v^{n+1/2}) at x_n (projection.py, "Hyperviscosity")."""
+    scene = dataclasses.replace(scenes.preset("taylor_green"), dx=1 / 12, projection="standard", hyperviscosity=0.08)
+    setup = scenes.build(scene, dtype=jnp.float64, method="isph")
+    assert [type(t).__name__ for t in setup.system.model.dissipation] == ["MorrisViscosity", "Hyperviscosity"]
+    hyper_system = setup.system
+    plain_system = dataclasses.replace(hyper_system, model=dataclasses.replace(
+        hyper_system.model, dissipation=hyper_system.model.dissipation[:1]))
+    search = neighbor_search(setup.system.space, setup.cutoff, setup.skin, format="dense")
+    state = perturbed(setup, amplitude=0.1)
+    nbrs = search.allocate(state.position)
+    dt = jnp.asarray(setup.dt)
+    _, step = fractional_step(search, solver=ConjugateGradient(tol=1e-11, regularization=0.0),
+                              **scene.projection_options)
+    step = jax.jit(step)
+    a, _, _ = step(state, nbrs, hyper_system, dt)
+    b, _, _ = step(state, nbrs, plain_system, dt)
+    np.testing.assert_allclose(np.asarray(a.position), np.asarray(b.position), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(a.pressure_half), np.asarray(b.pressure_half), rtol=1e-9, atol=1e-9)
+
+    @jax.jit
+    def damped(v):
+        ps = pressure_system(state.position, hyper_system, pairs_of(nbrs), dt, 0.0, scene.pressure_stabilization)
+        r4 = lambda u: rayleigh_dissipation(state.position, u, hyper_system, pairs_of(nbrs), ps.rho)  # noqa: E731
+        # the Morris part of R does not change with the split: take the difference of the two systems' R
+        r_m = lambda u: rayleigh_dissipation(state.position, u, plain_system, pairs_of(nbrs), ps.rho)  # noqa: E731
+        return v - dt * (jax.grad(r4)(v) - jax.grad(r_m)(v)) / hyper_system.particles.mass[:, None]
+
+    expected = np.asarray(damped(b.velocity))
+    change = np.abs(expected - np.asarray(b.velocity)).max()
+    assert change > 1e-3 * np.abs(np.asarray(b.velocity)).max()  # the term does something here
+    np.testing.assert_allclose(np.asarray(a.velocity), expected, rtol=0, atol=1e-9 * change)

@@ -149,10 +149,30 @@ def test_overrides_and_unknown_names():
     ({"neighbor_capacity": {"wcsph": 1.25, "isph": 1.3, "sph": 2.0}}, r"neighbor_capacity=.*'sph'"),
     ({"neighbor_capacity": {"wcsph": 1.25, "isph": 0.5}}, r"neighbor_capacity.isph=0.5.*\[1, 4\]"),
     ({"neighbor_capacity": "1.5"}, r"neighbor_capacity='1.5'"),
+    ({"hyperviscosity": -0.1}, "hyperviscosity=-0.1"),
+    ({"hyperviscosity": float("inf")}, "hyperviscosity=inf"),
+    ({"hyperviscosity": 0.1}, r"hyperviscosity=0.1 .*needs viscosity > 0, got viscosity=0.0"),
 ])
 def test_more_bad_scene_values_raise_clear_errors(changes, match):
     with pytest.raises(scenes.SceneError, match=match):
         dataclasses.replace(scenes.preset("dam_break"), **changes)
+
+
+def test_hyperviscosity_builds_its_term_and_time_step_limit():
+    """``hyperviscosity = c`` gives a Hyperviscosity term with nu_4 = c nu h^2 and the limit dt <= 0.01 h^4 / nu_4;
+    without it there is neither."""
+    base = dataclasses.replace(scenes.preset("taylor_green"), dx=1 / 10)
+    plain = scenes.build(base)
+    assert "hyperviscous" not in {k for k, v in plain.dt_limits.items() if v is not None}
+    setup = scenes.build(scenes.apply_overrides(base, {"hyperviscosity": "0.08"}), method="isph")
+    term = setup.system.model.dissipation[-1]
+    assert type(term).__name__ == "Hyperviscosity"
+    nu4 = 0.08 * base.viscosity * base.h**2
+    assert abs(float(term.coefficient) - nu4) < 1e-6 * nu4
+    assert abs(setup.dt_limits["hyperviscous"] - 0.01 * base.h**4 / nu4) < 1e-9
+    assert setup.dt == min(v for k, v in setup.dt_limits.items() if v is not None)  # the projection: no acoustic limit
+    strong = scenes.build(scenes.apply_overrides(base, {"hyperviscosity": "2"}), method="isph")
+    assert strong.dt == strong.dt_limits["hyperviscous"] < setup.dt  # past c = 0.08 it binds (viscous: 0.125 h^2/nu)
 
 
 def test_pressure_stabilization_reaches_the_projection():

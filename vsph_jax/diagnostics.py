@@ -22,11 +22,18 @@ U a reference flow speed, nu the kinematic viscosity and g the body acceleration
     \Delta t_{ac} = C_{a}\frac{h}{c + U},\quad
     \Delta t_{adv} = C_{a}\frac{h}{U},\quad
     \Delta t_{\nu} = C_\nu\frac{h^2}{\nu},\quad
+    \Delta t_{4} = C_4\frac{h^4}{\nu_4},\quad
     \Delta t_{g} = C_g\sqrt{h/|g|},
 
 with :math:`C_a = 0.25`, :math:`C_\nu = 0.125`, :math:`C_g = 0.25` (Morris et al. 1997;
 Monaghan 1992). The explicit scheme uses the acoustic limit, the projection the
-advective one.
+advective one. :math:`\Delta t_4` bounds the explicit hyperviscous damping
+(:class:`~vsph_jax.lagrangian.Hyperviscosity`, coefficient :math:`\nu_4`): a step multiplies a velocity
+pattern that is an eigenvector of the SPH Laplacian, eigenvalue :math:`\lambda`, by :math:`1 - \Delta t\,\nu_4
+\lambda^2`, stable for :math:`\Delta t \le 2/(\nu_4\lambda^2)`; by Gershgorin :math:`|\lambda| \le 2\kappa/h^2`
+with :math:`\kappa = h^2 \sum_b V_b F_{ab}` the Laplacian's row sum, on a lattice 3.4-5.7 in 2D for both kernels
+at h/dx = 1-2 (5.55 for the Wendland C2 kernel at 1.85 dx) and 5.2 / 6.4 in 3D (cubic spline at 1.3 dx, Wendland C2
+at 1.85 dx), so :math:`C_4 = 0.01` stays below the bound :math:`1/(2\kappa^2)` for :math:`\kappa` up to 7.
 """
 from __future__ import annotations
 
@@ -217,12 +224,16 @@ def time_step_limits(
     cfl: float = 0.25,
     viscous_factor: float = 0.125,
     force_factor: float = 0.25,
+    hyperviscosity: float = 0.0,
+    hyperviscous_factor: float = 0.01,
 ) -> dict:
-    """Each stability limit on dt (seconds); ``None`` where it does not apply."""
+    """Each stability limit on dt (seconds); ``None`` where it does not apply. ``hyperviscosity``: the
+    coefficient nu_4 (m^4/s) of :class:`~vsph_jax.lagrangian.Hyperviscosity`, 0 without it."""
     limits = {}
     if sound_speed is not None:
         limits["acoustic"] = cfl * h / (sound_speed + reference_speed)
     limits["advective"] = cfl * h / reference_speed if reference_speed > 0 else None
     limits["viscous"] = viscous_factor * h * h / viscosity if viscosity > 0 else None
+    limits["hyperviscous"] = hyperviscous_factor * h**4 / hyperviscosity if hyperviscosity > 0 else None
     limits["body_force"] = force_factor * math.sqrt(h / gravity) if gravity > 0 else None
     return limits

@@ -72,6 +72,7 @@ __all__ = [
     "Dissipation",
     "MorrisViscosity",
     "ArtificialViscosity",
+    "Hyperviscosity",
     "Model",
     "System",
     "kinetic_energy",
@@ -271,6 +272,52 @@ class ArtificialViscosity(Dissipation):
         c = mm * self.alpha * self.sound_speed * model.h / rho_bar * (-dwdr / safe_r) / (geom.r**2 + eta2)
         vx = jnp.minimum(dot_components(v_ab, geom.dx), 0.0)
         return 0.25 * jnp.sum(jnp.where(active & (geom.r > 0), c * vx**2, 0.0))
+
+
+class Hyperviscosity(Dissipation):
+    r"""A bi-Laplacian (hyperviscous) damping of the fluid's velocity noise, as a Rayleigh function.
+
+    .. math::
+        R = \frac{\nu_4}{2}\sum_{a\in\mathrm{fluid}} m_a\,|\mathbf{L}_a|^2,\qquad
+        \mathbf{L}_a = \sum_{b\in\mathrm{fluid}} \frac{m_b}{\rho_b}\,F_{ab}\,(\mathbf{v}_b - \mathbf{v}_a),\quad
+        F_{ab} = \frac{-2\,r_{ab}W'(r_{ab})}{r_{ab}^2 + 0.01h^2} \ge 0,
+
+    :math:`\mathbf{L}` being Morris's SPH Laplacian of the velocity (the viscous term's own, over fluid pairs),
+    and :math:`R` the discrete :math:`\tfrac12\int\rho\,\nu_4|\nabla^2\mathbf{v}|^2`. Its velocity gradient,
+    taken by ``jax.grad`` like every other dissipative force, is
+    :math:`-\partial R/\partial\mathbf{v}_a = -\nu_4\,[\mathsf{L}^T\mathsf{M}\,\mathsf{L}\,\mathbf{v}]_a`
+    (per component; :math:`\mathsf{L}` the matrix of the map :math:`\mathbf{v}\mapsto\mathbf{L}`, :math:`\mathsf{M}`
+    the fluid masses), the discrete :math:`-\rho\,\nu_4\nabla^4\mathbf{v}`; ``tests/test_lagrangian.py`` checks it
+    against that matrix product. Properties that follow from the form: R is quadratic and :math:`\ge 0`, so the
+    force dissipates (:math:`\dot E = -2R`); R does not change when a uniform velocity is added to the fluid, so the
+    forces sum to zero (momentum is kept); walls do not enter (the viscous term carries the wall condition).
+
+    Why. A Fourier mode of wavenumber k is damped at the rate :math:`\nu_4 k^4` against the viscosity's
+    :math:`\nu k^2`; with :math:`\nu_4 = c\,\nu h^2` (the scenes' ``hyperviscosity = c``) their ratio is
+    :math:`c\,(hk)^2`: about :math:`c\,(\pi h/dx)^2` at the lattice's scale (34 c at h = 1.85 dx) and
+    :math:`c\,(hk)^2 \to 0` as :math:`h \to 0` for a resolved flow (0.11 c for the Taylor-Green mode at 50 x 50
+    with that h): it damps particle-scale velocity noise, which a max-speed measure reads, and leaves the resolved
+    flow almost alone, a consistent term of second order in h. Opt-in (off by default); not in the paper. It is
+    explicit in the predictor, so :func:`~vsph_jax.diagnostics.time_step_limits` bounds dt by it
+    (``hyperviscous``).
+    """
+
+    coefficient: jax.Array = 0.0  # nu_4 (m^4/s)
+
+    def __call__(self, geom, velocity, rho, particles, model):
+        pairs = geom.pairs
+        fluid = particles.fluid
+        active = geom.mask & pairs.of_i(fluid) & pairs.of_j(fluid)
+        eta2 = 0.01 * model.h**2
+        weight = jnp.where(active, -2.0 * geom.r * model.kernel.dw_dr(geom.r, model.h) / (geom.r**2 + eta2), 0.0)
+        weight = weight * pairs.of_j(particles.mass / rho)
+        row = pairs.sum_over_j(weight)
+        total = 0.0
+        for c in range(velocity.shape[-1]):  # by components, as the geometry (see density.pair_geometry)
+            vc = velocity[:, c]
+            lap = pairs.sum_over_j(weight * pairs.of_j(vc)) - row * vc
+            total = total + jnp.sum(jnp.where(fluid, particles.mass * lap * lap, 0.0))
+        return 0.5 * self.coefficient * total
 
 
 class Model(eqx.Module):

@@ -125,6 +125,24 @@ at 24 walls (largest pressure 36 kPa), unilateral ones not at all (``tests/test_
 SPlisHSPlasH's dam break it reaches t = 1 s through the far-wall impact at the default dt, where the paper's
 velocity level stops (README, Validation).
 
+Hyperviscosity (beyond the paper; a scene's ``hyperviscosity``, :class:`~vsph_jax.lagrangian.Hyperviscosity`,
+off by default): its Rayleigh function :math:`R_4` is left out of the predictor (32) and applied as a fractional
+step of its own after the correction (33),
+
+.. math:: \mathbf{v}^{n+1/2} \leftarrow \mathbf{v}^{n+1/2}
+    - \Delta t\,M^{-1}\,\partial R_4/\partial\mathbf{v}\,\big(\mathbf{v}^{n+1/2}\big)
+
+(``jax.grad`` of :math:`R_4`, at the step's geometry :math:`x_n`), before :math:`x_{n+1} = x_n + \Delta t\,
+\mathbf{v}^{n+1/2}`. The term exists to damp particle-scale velocity noise, and the correction is where this step's
+noise comes from (the pressure's near-null modes, CG's tolerance): evaluated in the predictor, at
+:math:`\mathbf{v}^{n-1/2}`, the damping reaches the correction's noise one step late, after it has moved the
+particles. Measured 2026-12-24 (Taylor-Green, the record's settings, 50 x 50, float32, jitter seeds 0 / 1 / 2,
+``hyperviscosity = 0.08``): in the predictor max-speed error 1.81 / 2.28 / 2.37 %, the mode's amplitude -2.46 /
+-2.38 / -2.31 % at t = 2, L2 0.036-0.038; split after the correction 1.57 / 1.88 / 1.39 %, about -2.0 %, L2
+0.028-0.030 (README, Validation). The split step's velocity does not meet the constraint exactly (:math:`\nabla^4`
+keeps a divergence-free field divergence-free in the continuum, the SPH operators only approximately); the next
+step's projection takes up the rest, as it does the density feedback's.
+
 References:
     Kulasegaram & Bonet, sections 4-5, eqs. (16)-(20), (23)-(42); Cummins & Rudman (1999) and
     Shao & Lo (2003) for projection SPH.
@@ -142,7 +160,8 @@ import jax.scipy.sparse.linalg as jsl
 
 from .density import DensityJacobian, PairGeometry, density_jacobian, support_pairs
 from .diagnostics import step_stats
-from .lagrangian import (System, constraint_density, density, dissipation_of_geometry, external_energy, fluid_pairs,
+from .lagrangian import (Hyperviscosity, System, constraint_density, density, dissipation_of_geometry, external_energy,
+                         fluid_pairs,
                          geometry_and_density, kinetic_energy, pressure_energy_of_density)
 from .neighbors import NeighborList, NeighborSearch, did_overflow, mark_slots_overflow, pairs_of
 from .particles import State
@@ -481,6 +500,27 @@ def ps_compliance(system, dt, rep):
     return jax.ops.segment_sum(c, rep, num_segments=c.shape[0])
 
 
+def split_hyperviscosity(system: System) -> tuple[System, System | None]:
+    """``(system without Hyperviscosity terms, system with only those)``, the second ``None`` without any: the
+    predictor's dissipation and the split step's (module docstring, "Hyperviscosity")."""
+    terms = system.model.dissipation
+    hyper = tuple(t for t in terms if isinstance(t, Hyperviscosity))
+    if not hyper:
+        return system, None
+    rest = tuple(t for t in terms if not isinstance(t, Hyperviscosity))
+    return (eqx.tree_at(lambda s: s.model.dissipation, system, rest),
+            eqx.tree_at(lambda s: s.model.dissipation, system, hyper))
+
+
+def hyperviscous_step(v, hyper_system: System | None, ps, dt):
+    """v - dt M^{-1} dR_4/dv (v) on fluid particles at the pressure system's geometry (module docstring); v itself
+    without Hyperviscosity terms."""
+    if hyper_system is None:
+        return v
+    force = -jax.grad(dissipation_of_geometry, argnums=1)(ps.geometry, v, hyper_system, ps.rho)
+    return v + dt * ps.inv_mass[:, None] * force  # inv_mass: 1/m on fluid, 0 on walls
+
+
 def explicit_force(x, v, p, system, ps):
     """-grad of the external and pressure potentials and of the Rayleigh function at x_n.
 
@@ -727,7 +767,7 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
         # when a list overflows, so a truncated selection here would stay in P^{-1/2} (review, 2026-12-17)
         pairs = pairs_of(nbrs)
         ps = pressure_system(x, system, pairs, dt, free_surface_threshold, stabilization)
-        force = explicit_force(x, v, None, system, ps)
+        force = explicit_force(x, v, None, split_hyperviscosity(system)[0], ps)
         fluid = system.particles.fluid[:, None]
         v_tilde = jnp.where(fluid, v + dt * force / system.particles.mass[:, None], v)
         diagonal = ps.jacobi_diagonal()
@@ -757,7 +797,8 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
         ps = pressure_system(x, system, pairs, dt, free_surface_threshold, stabilization)
         slv = get_solver(x.dtype)
         # eq. (32): forces of the Lagrangian (23) at x_n with P^{n-1/2} frozen, and viscosity
-        force = explicit_force(x, v, p_old if incremental else None, system, ps)
+        predictor_system, hyper_system = split_hyperviscosity(system)
+        force = explicit_force(x, v, p_old if incremental else None, predictor_system, ps)
         v_tilde = jnp.where(fluid, v + dt * force / particles.mass[:, None], v)
 
         scale = rhs_scale(ps, system, jnp.linalg.norm(v_tilde, axis=-1) + jnp.linalg.norm(v, axis=-1))
@@ -919,6 +960,7 @@ def fractional_step(neighbor: NeighborSearch, solver: LinearSolver | None = None
 
         v_new = jnp.where(fluid, v_tilde + 0.5 * dt * ps.pressure_acceleration(dp), v)
         x_new = system.space.shift(x, dt * jnp.where(fluid, v_new, 0.0))  # walls stay put (a lid is a belt)
+        v_new = hyperviscous_step(v_new, hyper_system, ps, dt)  # its own fractional step (module docstring)
 
         p_mean = fix_constant(ps.expand(p_old) + 0.5 * dp)
         new_state = State(position=x_new, velocity=v_new, pressure=p_mean, time=state.time + dt, step=state.step + 1,

@@ -34,7 +34,7 @@ import numpy as np
 from . import boundaries
 from .diagnostics import time_step_limits
 from .kernels import CubicSpline, Kernel, WendlandC2
-from .lagrangian import ArtificialViscosity, Model, MorrisViscosity, QuadraticEnergy, System, TaitEnergy
+from .lagrangian import ArtificialViscosity, Hyperviscosity, Model, MorrisViscosity, QuadraticEnergy, System, TaitEnergy
 from .neighbors import NeighborSearch, make_space, neighbor_search
 from .particles import FLUID, WALL, Particles, State
 from .projection import STABILIZATION
@@ -122,6 +122,7 @@ class Scene:
     gravity: tuple | None = None
     viscosity: float = 0.0
     artificial_viscosity: float = 0.0
+    hyperviscosity: float = 0.0  # c: lagrangian.Hyperviscosity with nu_4 = c nu h^2 (0: none)
     no_slip: bool = True
     lid_velocity: tuple | None = None
     reference_speed: float = 1.0
@@ -261,10 +262,13 @@ def _validate(s: Scene):
               f"method's: {SKIN})")
     if not _finite_number(s.perturbation) or not 0 <= s.perturbation < 0.5:
         _fail(n, "perturbation", s.perturbation, "expected a number in [0, 0.5) (a fraction of dx)")
-    for fname in ("viscosity", "artificial_viscosity", "headroom", "shifting"):
+    for fname in ("viscosity", "artificial_viscosity", "hyperviscosity", "headroom", "shifting"):
         v = getattr(s, fname)
         if not _finite_number(v) or v < 0:
             _fail(n, fname, v, "expected a finite number >= 0")
+    if s.hyperviscosity > 0 and not s.viscosity > 0:
+        _fail(n, "hyperviscosity", s.hyperviscosity, f"is a multiple of the viscosity (nu_4 = hyperviscosity * "
+              f"viscosity * h^2) and needs viscosity > 0, got viscosity={s.viscosity!r}")
     for fname, what in (("neighbor_capacity", "a particle's neighbour slots"), ("cell_capacity", "a cell's slots")):
         v = getattr(s, fname)
         allowed = f"a number in [1, 4] ({what} over the largest count at allocation)"
@@ -422,7 +426,7 @@ def _coerce(scene: Scene, key: str, value):
     if isinstance(value, list):
         value = _tuplify(value)
     expected = type(current) if current is not None else None
-    if key in ("dx", "t_end", "h_factor", "rest_density", "viscosity", "artificial_viscosity",
+    if key in ("dx", "t_end", "h_factor", "rest_density", "viscosity", "artificial_viscosity", "hyperviscosity",
                "reference_speed", "sound_speed_factor", "cfl", "dt", "frame_interval", "headroom", "skin"):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise SceneError(f"scene key {key}={value!r} has the wrong type; expected a number")
@@ -890,6 +894,9 @@ def build_from_particles(scene: Scene, fluid_position, fluid_velocity, wall_posi
     if scene.artificial_viscosity > 0:
         dissipation.append(ArtificialViscosity(alpha=jnp.asarray(scene.artificial_viscosity, dtype),
                                                sound_speed=jnp.asarray(c, dtype)))
+    nu4 = scene.hyperviscosity * scene.viscosity * h * h
+    if nu4 > 0:
+        dissipation.append(Hyperviscosity(coefficient=jnp.asarray(nu4, dtype)))
     gravity = None if scene.gravity is None else jnp.asarray(scene.gravity, dtype)
     shifting = None
     if scene.shifting > 0:
@@ -905,7 +912,7 @@ def build_from_particles(scene: Scene, fluid_position, fluid_velocity, wall_posi
 
     g_mag = 0.0 if scene.gravity is None else float(np.linalg.norm(scene.gravity))
     limits = time_step_limits(h, scene.reference_speed, sound_speed=c if method == "wcsph" else None,
-                              viscosity=scene.viscosity, gravity=g_mag, cfl=scene.cfl)
+                              viscosity=scene.viscosity, gravity=g_mag, cfl=scene.cfl, hyperviscosity=nu4)
     excluded = "advective" if method == "wcsph" else "acoustic"
     dt = scene.dt if scene.dt is not None else min(v for k, v in limits.items() if v is not None and k != excluded)
     return Setup(scene=scene, system=system, state=state, cutoff=cutoff, skin=skin, dt=float(dt),
