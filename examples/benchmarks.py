@@ -71,6 +71,11 @@ CFL_ADAPTIVE = 0.75
 # the projection's Taylor-Green settings (README, "Taylor-Green with the projection"; validate_taylor_green_shifting_isph.json)
 STANDARD_TGV = STANDARD | {"shifting": "0.3", "perturbation": "0.05", "cfl": "0.5", "kernel": "wendland_c2",
                            "h_factor": "1.85", "pressure_stabilization": "0.2"}
+# the projection's Taylor-Green record (README, Validation; examples/results/taylor_green_hyperviscosity/): the shift
+# scaled by a speed and hyperviscosity; chosen at 50 x 50 and 100 x 100, so peers runs it beside STANDARD_TGV (the
+# chart and the stability map keep STANDARD_TGV, whose per-step shift was chosen across 20-50 per side)
+TGV_RECORD = STANDARD_TGV | {"shifting": "0.8", "shifting_scale": "speed", "neighbor_capacity": "1.25",
+                             "hyperviscosity": "0.08"}
 
 
 def variants(method: str, case: str):
@@ -148,6 +153,7 @@ def run_case(case: str, method: str, resolution, factor: float, t_end: float, dt
     wall = time.perf_counter() - t0
     out = {"case": case, "method": method, "label": method + (" + shifting" if scene.shifting > 0 else "")
            + (" standard" if method == "isph" and scene.projection == "standard" else "")
+           + (" + hyperviscosity" if scene.hyperviscosity > 0 else "")
            + (f" cfl {cfl:g}" if cfl is not None else "") + (" adaptive" if adaptive else ""),
            "shifting": scene.shifting, "perturbation": scene.perturbation, "resolution": resolution, "dx": dx,
            "factor": None if cfl is not None else factor, "cfl": cfl,
@@ -973,7 +979,7 @@ def peers(args) -> dict:
             results["pysph"].append(r)
             print({k: r[k] for k in ("example", "wall_time_s", "returncode")}, flush=True)
         for method in (args.methods if tgv else []):
-            for over in variants(method, "taylor_green"):
+            for over in variants(method, "taylor_green") + ([TGV_RECORD] if method == "isph" else []):
                 r = run_case("taylor_green", method, 50, 1.0, 2.0, args.dtype, overrides=over)
                 e = tgv_error_at(r, 2.0)
                 results["vsph_jax"].append(_strip(r) | {"error_at_2": e, "max_speed_error_max": max(
