@@ -3,6 +3,7 @@ hand-derived matrix (eq. 42), a dense solve, eq. (9) for the Lagrangian of eq. (
 and runs (hydrostatic tank, dam break at ten times the explicit time step)."""
 import dataclasses
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -760,3 +761,34 @@ def test_hyperviscosity_is_a_step_of_its_own_after_the_correction():
     change = np.abs(expected - np.asarray(b.velocity)).max()
     assert change > 1e-3 * np.abs(np.asarray(b.velocity)).max()  # the term does something here
     np.testing.assert_allclose(np.asarray(a.velocity), expected, rtol=0, atol=1e-9 * change)
+
+
+def test_gradient_through_the_hyperviscous_step_equals_finite_differences():
+    """Reverse mode through three projection steps with hyperviscosity (its split step is jax.grad of R_4 inside the
+    step, so the gradient takes a second derivative of R_4): d loss / d nu_4 and a directional derivative in the
+    initial velocity equal central differences (float64, CG at 1e-12)."""
+    scene = dataclasses.replace(scenes.preset("taylor_green"), dx=1 / 10, projection="standard", hyperviscosity=0.08)
+    setup = scenes.build(scene, dtype=jnp.float64, method="isph")
+    search = neighbor_search(setup.system.space, setup.cutoff, setup.skin, format="dense")
+    state = perturbed(setup, amplitude=0.1)
+    nbrs = search.allocate(state.position, extra_capacity=4)
+    dt = jnp.asarray(setup.dt)
+    _, step = fractional_step(search, solver=ConjugateGradient(tol=1e-12, regularization=0.0),
+                              **scene.projection_options)
+    nu4 = setup.system.model.dissipation[-1].coefficient
+    direction = jax.random.normal(jax.random.PRNGKey(5), state.velocity.shape)
+
+    @jax.jit
+    def loss(scale, eps):
+        system = eqx.tree_at(lambda s: s.model.dissipation[-1].coefficient, setup.system, scale * nu4)
+        s, nb = dataclasses.replace(state, velocity=state.velocity + eps * direction), nbrs
+        for _ in range(3):
+            s, nb, _ = step(s, nb, system, dt)
+        return jnp.sum(s.velocity**2)
+
+    grad = jax.jit(jax.grad(loss, argnums=(0, 1)))(1.0, 0.0)
+    h = 1e-5
+    fd = ((loss(1.0 + h, 0.0) - loss(1.0 - h, 0.0)) / (2 * h), (loss(1.0, h) - loss(1.0, -h)) / (2 * h))
+    for g, f in zip(grad, fd):
+        assert abs(float(f)) > 0
+        assert abs(float(g) - float(f)) < 1e-6 * abs(float(f)), (float(g), float(f))
