@@ -302,7 +302,8 @@ class Hyperviscosity(Dissipation):
     (``hyperviscous``).
     """
 
-    coefficient: jax.Array = 0.0  # nu_4 (m^4/s)
+    coefficient: jax.Array = 0.0  # nu_4 (m^4/s): a leaf of its own (scenes.build sets c nu h^2 once; changing the
+    # viscosity or h of a built system later, e.g. through inverse.Viscosity, leaves it as it is)
 
     def __call__(self, geom, velocity, rho, particles, model):
         pairs = geom.pairs
