@@ -298,8 +298,9 @@ class Hyperviscosity(Dissipation):
     :math:`c\,(hk)^2 \to 0` as :math:`h \to 0` for a resolved flow (0.11 c for the Taylor-Green mode at 50 x 50
     with that h): it damps particle-scale velocity noise, which a max-speed measure reads, and leaves the resolved
     flow almost alone, a consistent term of second order in h. Opt-in (off by default); not in the paper. It is
-    explicit in the predictor, so :func:`~vsph_jax.diagnostics.time_step_limits` bounds dt by it
-    (``hyperviscous``).
+    explicit: in the explicit scheme's force like the viscosity, in the projection as a step of its own after the
+    correction (:mod:`vsph_jax.projection`, "Hyperviscosity"), so :func:`~vsph_jax.diagnostics.time_step_limits`
+    bounds dt by it (``hyperviscous``).
     """
 
     coefficient: jax.Array = 0.0  # nu_4 (m^4/s): a leaf of its own (scenes.build sets c nu h^2 once; changing the

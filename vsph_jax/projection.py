@@ -127,21 +127,25 @@ velocity level stops (README, Validation).
 
 Hyperviscosity (beyond the paper; a scene's ``hyperviscosity``, :class:`~vsph_jax.lagrangian.Hyperviscosity`,
 off by default): its Rayleigh function :math:`R_4` is left out of the predictor (32) and applied as a fractional
-step of its own after the correction (33),
+step of its own at the end of the step, after the correction (33) and after the positions have moved,
+:math:`x_{n+1} = x_n + \Delta t\,\mathbf{v}^{n+1/2}` with the corrected velocity:
 
 .. math:: \mathbf{v}^{n+1/2} \leftarrow \mathbf{v}^{n+1/2}
     - \Delta t\,M^{-1}\,\partial R_4/\partial\mathbf{v}\,\big(\mathbf{v}^{n+1/2}\big)
 
-(``jax.grad`` of :math:`R_4`, at the step's geometry :math:`x_n`), before :math:`x_{n+1} = x_n + \Delta t\,
-\mathbf{v}^{n+1/2}`. The term exists to damp particle-scale velocity noise, and the correction is where this step's
-noise comes from (the pressure's near-null modes, CG's tolerance): evaluated in the predictor, at
-:math:`\mathbf{v}^{n-1/2}`, the damping reaches the correction's noise one step late, after it has moved the
-particles. Measured 2026-12-24 (Taylor-Green, the record's settings, 50 x 50, float32, jitter seeds 0 / 1 / 2,
-``hyperviscosity = 0.08``): in the predictor max-speed error 1.81 / 2.28 / 2.37 %, the mode's amplitude -2.46 /
--2.38 / -2.31 % at t = 2, L2 0.036-0.038; split after the correction 1.57 / 1.88 / 1.39 %, about -2.0 %, L2
-0.028-0.030 (README, Validation). The split step's velocity does not meet the constraint exactly (:math:`\nabla^4`
-keeps a divergence-free field divergence-free in the continuum, the SPH operators only approximately); the next
-step's projection takes up the rest, as it does the density feedback's.
+(``jax.grad`` of :math:`R_4`, at the step's geometry :math:`x_n`). The damped velocity is the one the step hands
+on (the next step's :math:`\mathbf{v}^{n-1/2}`) and the one a frame reports. The term exists to damp
+particle-scale velocity noise, and the correction is where a step's noise comes from (the pressure's near-null
+modes, CG's tolerance): here the damping reaches that noise before anything reads it; in the predictor, at
+:math:`\mathbf{v}^{n-1/2}`, a frame would read it undamped. The particles move with the corrected velocity, which
+meets the constraint: the damped one does not exactly (:math:`\nabla^4` keeps a divergence-free field
+divergence-free in the continuum, the SPH operators only approximately), and the next step's projection takes up
+the rest, as it does the density feedback's. Measured 2026-12-24 (Taylor-Green, the record's settings, 50 x 50,
+float32, jitter seeds 0 / 1 / 2, ``hyperviscosity = 0.08``): this placement 1.59 / 1.67 / 1.44 % max-speed error
+to t = 2, the mode's amplitude about -2.0 % at t = 2, L2 0.029-0.030; in the predictor 1.81 / 2.28 / 2.37 %,
+-2.3 to -2.5 %, L2 0.036-0.038; damped before the positions move, seed 0 stopped at t = 0.2 (density 5.7 %: the
+damped velocity compressed the stretched lattice). README, Validation. ``tests/test_projection.py`` checks the
+placement.
 
 References:
     Kulasegaram & Bonet, sections 4-5, eqs. (16)-(20), (23)-(42); Cummins & Rudman (1999) and
@@ -161,8 +165,7 @@ import jax.scipy.sparse.linalg as jsl
 from .density import DensityJacobian, PairGeometry, density_jacobian, support_pairs
 from .diagnostics import step_stats
 from .lagrangian import (Hyperviscosity, System, constraint_density, density, dissipation_of_geometry, external_energy,
-                         fluid_pairs,
-                         geometry_and_density, kinetic_energy, pressure_energy_of_density)
+                         fluid_pairs, geometry_and_density, kinetic_energy, pressure_energy_of_density)
 from .neighbors import NeighborList, NeighborSearch, did_overflow, mark_slots_overflow, pairs_of
 from .particles import State
 
@@ -513,8 +516,8 @@ def split_hyperviscosity(system: System) -> tuple[System, System | None]:
 
 
 def hyperviscous_step(v, hyper_system: System | None, ps, dt):
-    """v - dt M^{-1} dR_4/dv (v) on fluid particles at the pressure system's geometry (module docstring); v itself
-    without Hyperviscosity terms."""
+    """v - dt M^{-1} dR_4/dv (v) on fluid particles at the pressure system's geometry, the step's last operation
+    (module docstring, "Hyperviscosity"); v itself without Hyperviscosity terms."""
     if hyper_system is None:
         return v
     force = -jax.grad(dissipation_of_geometry, argnums=1)(ps.geometry, v, hyper_system, ps.rho)
