@@ -749,13 +749,14 @@ def test_hyperviscosity_is_a_step_of_its_own_after_the_correction():
     np.testing.assert_allclose(np.asarray(a.position), np.asarray(b.position), rtol=0, atol=1e-12)
     np.testing.assert_allclose(np.asarray(a.pressure_half), np.asarray(b.pressure_half), rtol=1e-9, atol=1e-9)
 
+    hyper_only = dataclasses.replace(hyper_system, model=dataclasses.replace(
+        hyper_system.model, dissipation=hyper_system.model.dissipation[1:]))
+
     @jax.jit
     def damped(v):
         ps = pressure_system(state.position, hyper_system, pairs_of(nbrs), dt, 0.0, scene.pressure_stabilization)
-        r4 = lambda u: rayleigh_dissipation(state.position, u, hyper_system, pairs_of(nbrs), ps.rho)  # noqa: E731
-        # the Morris part of R does not change with the split: take the difference of the two systems' R
-        r_m = lambda u: rayleigh_dissipation(state.position, u, plain_system, pairs_of(nbrs), ps.rho)  # noqa: E731
-        return v - dt * (jax.grad(r4)(v) - jax.grad(r_m)(v)) / hyper_system.particles.mass[:, None]
+        grad_r4 = jax.grad(rayleigh_dissipation, argnums=1)(state.position, v, hyper_only, pairs_of(nbrs), ps.rho)
+        return v - dt * grad_r4 / hyper_system.particles.mass[:, None]
 
     expected = np.asarray(damped(b.velocity))
     change = np.abs(expected - np.asarray(b.velocity)).max()
