@@ -922,6 +922,67 @@ def _pysph_tgv_errors(out: str) -> dict:
     return _pysph_json(code)
 
 
+#: the ``vsph run`` command whose wall time the paired rounds set against DFSPH's (the ``cfl`` row of the peers' runs)
+PAIRED_COMMAND = ["run", "dam_break_splishsplash", "--method", "isph", "--set", "projection=standard", "--adaptive",
+                  "--cfl", str(CFL_ADAPTIVE), "--no-vtk", "--no-progress"]
+
+
+def _vsph_process(t_end: float, out: Path, dtype: str) -> dict:
+    """``vsph run`` (PAIRED_COMMAND) in a fresh process, as a user runs it: its summary's run and compile times and
+    the whole process's wall time (import, scene build, compilation, run, frames written)."""
+    if out.exists():
+        shutil.rmtree(out)
+    t0 = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-m", "vsph_jax.cli", *PAIRED_COMMAND, "--t-end", str(t_end),
+                           "--dtype", dtype, "--out", str(out)], capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    summary_path = out / "summary.json"
+    if proc.returncode != 0 or not summary_path.exists():
+        return {"returncode": proc.returncode, "process_wall_s": wall, "error": proc.stderr.strip()[-300:]}
+    s = json.loads(summary_path.read_text())
+    return {"returncode": proc.returncode, "process_wall_s": wall, "run_time_s": s["run_time_s"],
+            "compile_time_s": s["compile_time_s"], "steps": s["steps"], "status": s.get("status")}
+
+
+def paired_rounds(rounds: int, t_end: float, work: Path, dtype: str) -> dict | None:
+    """The dam break's wall-time comparison as paired ratios: ``rounds`` rounds, each running DFSPH's process and
+    ``vsph run`` (PAIRED_COMMAND, a fresh process) one after the other, the order alternating between rounds; per
+    round our run time (and our whole process) over DFSPH's whole process, and the medians. A single pair of runs
+    moves with this machine's load by up to 1.5 times (2026-12-24: 0.75-1.49 per pair); the rounds' median is the
+    comparison. None if SPlisHSPlasH is not installed."""
+    if not (PEERS_DIR / "splishsplash" / "bin" / "splash").exists():
+        return None
+    rows = []
+    for k in range(rounds):
+        order = ("dfsph", "vsph") if k % 2 else ("vsph", "dfsph")
+        got = {}
+        for who in order:
+            if who == "dfsph":
+                r = _splishsplash(4, 0.005, work / "pair_dfsph", t_end)
+                got[who] = {"wall_time_s": r["wall_time_s"], "steps": r["steps"], "returncode": r["returncode"]}
+            else:
+                got[who] = _vsph_process(t_end, work / "pair_vsph", dtype)
+        ok = got["dfsph"]["returncode"] == 0 and "run_time_s" in got["vsph"] and got["vsph"].get("status") == "ok"
+        row = {"round": k + 1, "order": list(order), "dfsph": got["dfsph"], "vsph_jax": got["vsph"]}
+        if ok:
+            row["ratio_run"] = got["vsph"]["run_time_s"] / got["dfsph"]["wall_time_s"]
+            row["ratio_process"] = got["vsph"]["process_wall_s"] / got["dfsph"]["wall_time_s"]
+        rows.append(row)
+        print("paired round", json.dumps(row), flush=True)
+    good = [r for r in rows if "ratio_run" in r]
+
+    def med(key, who=None):
+        vals = [r[who][key] if who else r[key] for r in good]
+        return float(np.median(vals)) if vals else None
+
+    return {"command": "vsph " + " ".join(PAIRED_COMMAND) + f" --t-end {t_end:g} --dtype {dtype}",
+            "against": "SPlisHSPlasH DFSPH, its whole process (scene set-up included)", "rounds": rows,
+            "median_ratio_run": med("ratio_run"), "median_ratio_process": med("ratio_process"),
+            "median_vsph_run_time_s": med("run_time_s", "vsph_jax"),
+            "median_vsph_process_s": med("process_wall_s", "vsph_jax"),
+            "median_dfsph_wall_time_s": med("wall_time_s", "dfsph")}
+
+
 def peers(args) -> dict:
     if args.install:
         install_peers(PEERS_DIR)
@@ -1001,6 +1062,11 @@ def peers(args) -> dict:
             kept = _dated([r for r in entries if case_of(r) not in args.cases], old_date)
             results[code] = kept + results.get(code, [])
     report = {"benchmark": "peers", "machine": machine(), "t_end_dam_break": t_end, "results": results}
+    pairs = paired_rounds(args.pairs, t_end, work, args.dtype) if dam and args.pairs > 0 else None
+    if pairs is not None:
+        report["dam_break_pairs"] = pairs | {"date": today}
+    elif old is not None and "dam_break_pairs" in old:
+        report["dam_break_pairs"] = old["dam_break_pairs"]  # kept (dated) when the dam break was not rerun
     _plot_peers(report, args.out / "bench_peers.png")
     return report
 
@@ -1060,6 +1126,8 @@ def main(argv=None):
     ap.add_argument("--cases", nargs="+", default=["dam_break", "taylor_green"], choices=("dam_break", "taylor_green"),
                     help="chart, stability, peers: the cases to run (with --merge the others' stored runs are kept)")
     ap.add_argument("--install", action="store_true", help="peers: install each peer into its own venv first")
+    ap.add_argument("--pairs", type=int, default=None, help="peers: rounds of DFSPH against `vsph run` in turn for "
+                    "the dam break's paired wall-time ratio (default 7; 0 skips them; 1 with --small)")
     ap.add_argument("--work", default="/tmp/vsph_peers_work", help="peers: scratch folder for their outputs")
     ap.add_argument("--merge", action="store_true", help="chart, stability, peers, throughput: keep the other methods' (peers: "
                                                            "cases') runs of the existing OUT/bench_<what>.json")
@@ -1067,6 +1135,10 @@ def main(argv=None):
                                                                  "runs in OUT/bench_chart.json")
     ap.add_argument("--out", type=Path, default=RESULTS)
     args = ap.parse_args(argv)
+    if args.pairs is None:
+        args.pairs = 1 if args.small else 7
+    if args.pairs < 0:
+        ap.error(f"--pairs must be 0 or more, got --pairs={args.pairs}")
     import jax
 
     if args.dtype == "float64":  # JAX's 64-bit mode before any computation (scenes.build refuses float64 without it)
