@@ -32,7 +32,8 @@ tolerance (5 % isph, 15 % wcsph), and total energy above 1.05 times the start (`
 A failed run is a result: its time, step and reason are recorded.
 
 Timings on this machine are noisy: each configuration runs alone in this process, one after another;
-throughput quotes medians over repeats; the peer comparison runs each code in turn in one session.
+throughput quotes medians over repeats; the peer comparison runs each code in turn in one session, and the
+dam break's wall time against DFSPH as the median of paired rounds (``--pairs``: the two processes in turn).
 """
 from __future__ import annotations
 
