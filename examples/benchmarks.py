@@ -449,19 +449,10 @@ class _Counter:
     calls = 0
 
 
-def _measure_throughput(method: str, n: int, dim: int, steps: int, repeats: int, dtype: str,
-                        min_seconds: float = 2.0) -> dict:
-    """Step time at the start of a dam break (from rest, after the starting pressure): the median over samples of
-    one compiled chunk of ``steps`` steps, each from the same starting state, after one untimed call."""
-    import resource
-
-    from vsph_jax.hostmemory import keep_freed_memory
-
-    keep_freed_memory()  # as the vsph command does (its own process: before the first computation)
+def _throughput_case(method: str, n: int, dim: int, steps: int, dtype: str) -> dict:
+    """The dam break from rest at ``n`` particles per unit length: its set-up, neighbour list, the state after the
+    starting pressure and the compiled chunk of ``steps`` steps (the throughput's measured function)."""
     import jax
-
-    if dtype == "float64":  # a fresh process (see throughput): its own 64-bit mode
-        jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
 
     from vsph_jax import driver, scenes
@@ -485,7 +476,75 @@ def _measure_throughput(method: str, n: int, dim: int, steps: int, repeats: int,
     state, chunk = build(None)
     t0 = time.perf_counter()
     compiled = chunk.lower(state, nbrs, system, dt).compile()
-    compile_s = time.perf_counter() - t0
+    return {"setup": setup, "system": system, "nbrs": nbrs, "dt": dt, "build": build, "state": state,
+            "compiled": compiled, "allocate_s": allocate_s, "compile_s": time.perf_counter() - t0,
+            "particles": setup.n_fluid + setup.n_wall}
+
+
+def _paired_flatness(method: str, sizes: list, steps: int, rounds: int, dtype: str, seconds: float = 0.4) -> dict:
+    """Flatness as paired ratios: every 2D size's chunk compiled in one process, then ``rounds`` rounds, each timing
+    every size in turn (the median of its chunks over ``seconds``, at least one); per round max/min over the sizes of
+    the microseconds per particle-step, and the median over the rounds. A slow phase of the machine then falls on
+    every size of a round alike, where the per-size processes of :func:`throughput` meet it at different times (the
+    same size moved by up to 1.7 times between sweeps)."""
+    from vsph_jax.hostmemory import keep_freed_memory
+
+    keep_freed_memory()
+    import jax
+
+    if dtype == "float64":
+        jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+
+    cases = []
+    for n in sizes:
+        chunk_steps = steps if n < 200 else max(2, steps // 3)  # as throughput's per-size processes
+        c = _throughput_case(method, n, 2, chunk_steps, dtype)
+        compiled, state, nbrs, system, dt = c["compiled"], c["state"], c["nbrs"], c["system"], c["dt"]
+
+        def sample(compiled=compiled, state=state, nbrs=nbrs, system=system, dt=dt, k=chunk_steps, p=c["particles"]):
+            t0 = time.perf_counter()
+            s, _, stats = compiled(state, nbrs, system, dt)
+            jax.block_until_ready(s.position)
+            elapsed = time.perf_counter() - t0
+            if bool(jnp.any(stats.overflow)):
+                raise RuntimeError(f"neighbour list overflowed at N = {p}")
+            return 1e6 * elapsed / k / p
+
+        sample()  # the untimed first call (see _measure_throughput)
+        cases.append((c["particles"], sample))
+    per = {p: [] for p, _ in cases}
+    for _ in range(rounds):
+        for p, sample in cases:
+            end, xs = time.perf_counter() + seconds, [sample()]
+            while time.perf_counter() < end:
+                xs.append(sample())
+            per[p].append(float(np.median(xs)))
+    ratios = [max(v[r] for v in per.values()) / min(v[r] for v in per.values()) for r in range(rounds)]
+    return {"method": method, "dtype": dtype, "particles": [p for p, _ in cases],
+            "us_per_particle_step_rounds": {str(p): v for p, v in per.items()},
+            "us_per_particle_step_median": {str(p): float(np.median(v)) for p, v in per.items()},
+            "max_over_min_rounds": ratios, "max_over_min_median": float(np.median(ratios))}
+
+
+def _measure_throughput(method: str, n: int, dim: int, steps: int, repeats: int, dtype: str,
+                        min_seconds: float = 2.0) -> dict:
+    """Step time at the start of a dam break (from rest, after the starting pressure): the median over samples of
+    one compiled chunk of ``steps`` steps, each from the same starting state, after one untimed call."""
+    import resource
+
+    from vsph_jax.hostmemory import keep_freed_memory
+
+    keep_freed_memory()  # as the vsph command does (its own process: before the first computation)
+    import jax
+
+    if dtype == "float64":  # a fresh process (see throughput): its own 64-bit mode
+        jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+
+    case = _throughput_case(method, n, dim, steps, dtype)
+    setup, system, nbrs, dt, build = case["setup"], case["system"], case["nbrs"], case["dt"], case["build"]
+    state, compiled, allocate_s, compile_s = case["state"], case["compiled"], case["allocate_s"], case["compile_s"]
     # one untimed call first: its one-time costs (the heap's first growth, the worker threads' start) are no
     # step's. Then every sample runs the same chunk from the same state (the steps the CG count below counts),
     # for at least min_seconds and repeats samples: at 1,058 particles a 10-step chunk takes a few ms, and three
@@ -597,29 +656,45 @@ def throughput(args) -> dict:
                    peak_rss_mb=max(r["peak_rss_mb"] for r in good), sweeps=len(good))
         row["particle_steps_per_s"] = 1e6 / row["us_per_particle_step"]
         rows.append(row)
+    paired = {}
+    rounds, seconds = (2, 0.0) if args.small else (7, 0.4)
+    for method in args.methods:
+        code = (f"import json, sys; sys.path.insert(0, {str(HERE)!r}); import benchmarks as b; "
+                f"print('ROW', json.dumps(b._paired_flatness({method!r}, {sizes[method]!r}, {steps}, {rounds}, "
+                f"{args.dtype!r}, {seconds})))")
+        proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=1200)
+        line = [x for x in proc.stdout.splitlines() if x.startswith("ROW ")]
+        paired[method] = (json.loads(line[0][4:]) if proc.returncode == 0 and line
+                          else {"error": (proc.stderr.strip().splitlines() or ["?"])[-1]})
+        print("paired flatness", json.dumps(paired[method]), flush=True)
     first = _first_step_time()
     print("first step:", first, flush=True)
     path = args.out / "bench_throughput.json"
     old = json.loads(path.read_text()) if args.merge and path.exists() else None
-    report = merge_throughput(old, rows, args.methods, args.dtype, first)
+    report = merge_throughput(old, rows, args.methods, args.dtype, first, paired)
     _plot_throughput(report, args.out / "bench_throughput.png")
     return report
 
 
-def merge_throughput(old: dict | None, rows: list, methods, dtype: str, first: dict) -> dict:
+def merge_throughput(old: dict | None, rows: list, methods, dtype: str, first: dict, paired: dict | None = None) -> dict:
     """The throughput report of ``rows`` (the methods run now), with ``old``'s rows of the other methods kept
     (``--merge``; each row says when it was measured) and each method's 2D flatness, max over min of the
-    microseconds per particle-step."""
-    rows = _dated(rows, machine()["date"])
+    microseconds per particle-step: of the per-size medians (``flatness_max_over_min_2d``) and, where measured, as
+    the median of paired rounds (``flatness_paired_2d``, :func:`_paired_flatness`)."""
+    today = machine()["date"]
+    rows = _dated(rows, today)
+    paired = {m: dict(v, date=today) for m, v in (paired or {}).items()}
     if old is not None:
         rows = _dated([r for r in old["rows"] if r["method"] not in methods], old.get("machine", {}).get("date")) + rows
+        paired = {m: v for m, v in old.get("flatness_paired_2d", {}).items() if m not in methods} | paired
     flat = {}
     for method in dict.fromkeys(r["method"] for r in rows):
         per = [r["us_per_particle_step"] for r in rows if r["method"] == method and r.get("dimension") == 2
                and "us_per_particle_step" in r]
         flat[method] = None if not per else max(per) / min(per)
     return {"benchmark": "throughput", "machine": machine(), "dtype": dtype, "scene": "dam_break from rest",
-            "rows": rows, "first_step": first, "flatness_max_over_min_2d": flat, "flatness_target": 1.5}
+            "rows": rows, "first_step": first, "flatness_max_over_min_2d": flat, "flatness_paired_2d": paired,
+            "flatness_target": 1.5}
 
 
 def _plot_throughput(report, path):
