@@ -476,9 +476,22 @@ def _throughput_case(method: str, n: int, dim: int, steps: int, dtype: str) -> d
     state, chunk = build(None)
     t0 = time.perf_counter()
     compiled = chunk.lower(state, nbrs, system, dt).compile()
+    compile_s = time.perf_counter() - t0
+    n_total = setup.n_fluid + setup.n_wall
+
+    def sample():
+        """Seconds of one call of the compiled chunk from the starting state (an overflow is an error)."""
+        t0 = time.perf_counter()
+        s, _, stats = compiled(state, nbrs, system, dt)
+        jax.block_until_ready(s.position)
+        elapsed = time.perf_counter() - t0
+        if bool(jnp.any(stats.overflow)):
+            raise RuntimeError(f"neighbour list overflowed at N = {n_total}")
+        return elapsed
+
     return {"setup": setup, "system": system, "nbrs": nbrs, "dt": dt, "build": build, "state": state,
-            "compiled": compiled, "allocate_s": allocate_s, "compile_s": time.perf_counter() - t0,
-            "particles": setup.n_fluid + setup.n_wall}
+            "compiled": compiled, "allocate_s": allocate_s, "compile_s": compile_s, "particles": n_total,
+            "sample": sample}
 
 
 def _paired_flatness(method: str, sizes: list, steps: int, rounds: int, dtype: str, seconds: float = 0.4) -> dict:
@@ -494,22 +507,14 @@ def _paired_flatness(method: str, sizes: list, steps: int, rounds: int, dtype: s
 
     if dtype == "float64":
         jax.config.update("jax_enable_x64", True)
-    import jax.numpy as jnp
 
     cases = []
     for n in sizes:
         chunk_steps = steps if n < 200 else max(2, steps // 3)  # as throughput's per-size processes
         c = _throughput_case(method, n, 2, chunk_steps, dtype)
-        compiled, state, nbrs, system, dt = c["compiled"], c["state"], c["nbrs"], c["system"], c["dt"]
 
-        def sample(compiled=compiled, state=state, nbrs=nbrs, system=system, dt=dt, k=chunk_steps, p=c["particles"]):
-            t0 = time.perf_counter()
-            s, _, stats = compiled(state, nbrs, system, dt)
-            jax.block_until_ready(s.position)
-            elapsed = time.perf_counter() - t0
-            if bool(jnp.any(stats.overflow)):
-                raise RuntimeError(f"neighbour list overflowed at N = {p}")
-            return 1e6 * elapsed / k / p
+        def sample(timed=c["sample"], k=chunk_steps, p=c["particles"]):  # microseconds per particle-step
+            return 1e6 * timed() / k / p
 
         sample()  # the untimed first call (see _measure_throughput)
         cases.append((c["particles"], sample))
@@ -540,7 +545,6 @@ def _measure_throughput(method: str, n: int, dim: int, steps: int, repeats: int,
 
     if dtype == "float64":  # a fresh process (see throughput): its own 64-bit mode
         jax.config.update("jax_enable_x64", True)
-    import jax.numpy as jnp
 
     case = _throughput_case(method, n, dim, steps, dtype)
     setup, system, nbrs, dt, build = case["setup"], case["system"], case["nbrs"], case["dt"], case["build"]
@@ -550,15 +554,7 @@ def _measure_throughput(method: str, n: int, dim: int, steps: int, repeats: int,
     # for at least min_seconds and repeats samples: at 1,058 particles a 10-step chunk takes a few ms, and three
     # samples right after compiling read 1.15-1.32 us a particle-step where a process sampling for seconds
     # read 0.52 (2026-12-18, twentieth session)
-    def sample():
-        t0 = time.perf_counter()
-        s, _, stats = compiled(state, nbrs, system, dt)
-        jax.block_until_ready(s.position)
-        elapsed = time.perf_counter() - t0
-        if bool(jnp.any(stats.overflow)):
-            raise RuntimeError(f"neighbour list overflowed at N = {setup.n_fluid + setup.n_wall}")
-        return elapsed
-
+    sample = case["sample"]
     sample()
     times, t_start = [], time.perf_counter()
     while len(times) < repeats or time.perf_counter() - t_start < min_seconds:
