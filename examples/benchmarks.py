@@ -525,9 +525,19 @@ def _paired_flatness(method: str, sizes: list, steps: int, rounds: int, dtype: s
             while time.perf_counter() < end:
                 xs.append(sample())
             per[p].append(float(np.median(xs)))
-    ratios = [max(v[r] for v in per.values()) / min(v[r] for v in per.values()) for r in range(rounds)]
-    return {"method": method, "dtype": dtype, "particles": [p for p, _ in cases],
-            "us_per_particle_step_rounds": {str(p): v for p, v in per.items()},
+    return {"method": method, "dtype": dtype, "particles": [p for p, _ in cases]} | paired_flatness_of(per)
+
+
+def paired_flatness_of(per: dict) -> dict:
+    """The paired flatness of per-size timings ``per`` ({size: [one value per round]}, every size timed once a
+    round): each round's max over min across the sizes, their median, and each size's median."""
+    rounds = {len(v) for v in per.values()}
+    if len(rounds) != 1 or not rounds.pop() or len(per) < 2:
+        raise ValueError(f"paired_flatness_of: every size needs the same number (> 0) of rounds, and two sizes or "
+                         f"more; got {({k: len(v) for k, v in per.items()})}")
+    n = len(next(iter(per.values())))
+    ratios = [max(v[r] for v in per.values()) / min(v[r] for v in per.values()) for r in range(n)]
+    return {"us_per_particle_step_rounds": {str(p): list(v) for p, v in per.items()},
             "us_per_particle_step_median": {str(p): float(np.median(v)) for p, v in per.items()},
             "max_over_min_rounds": ratios, "max_over_min_median": float(np.median(ratios))}
 

@@ -56,6 +56,34 @@ def test_merge_keeps_the_other_runs_with_the_date_they_were_measured(bench, tmp_
         bench._kept_runs(args, "bench_chart.json", {"taylor_green": 2.0, "dam_break": 0.6})
 
 
+def test_paired_flatness_is_the_median_of_each_rounds_max_over_min(bench):
+    # round 2 is a slow phase for every size: per-round ratios see through it, the per-size medians' ratio does not
+    per = {1000: [2.0, 4.0, 2.2], 50000: [1.0, 2.0, 1.0], 200000: [1.1, 2.5, 1.2]}
+    got = bench.paired_flatness_of(per)
+    assert got["max_over_min_rounds"] == pytest.approx([2.0, 2.0, 2.2])
+    assert got["max_over_min_median"] == pytest.approx(2.0)
+    assert got["us_per_particle_step_median"] == {"1000": 2.2, "50000": 1.0, "200000": 1.2}
+    with pytest.raises(ValueError, match="same number"):
+        bench.paired_flatness_of({1000: [1.0, 2.0], 50000: [1.0]})
+    with pytest.raises(ValueError, match="two sizes"):
+        bench.paired_flatness_of({1000: [1.0]})
+
+
+def test_throughput_merge_keeps_the_other_methods_paired_flatness(bench):
+    old = {"machine": {"date": "2026-12-19"}, "rows": [
+        {"method": "wcsph", "dimension": 2, "us_per_particle_step": 0.6},
+        {"method": "wcsph", "dimension": 2, "us_per_particle_step": 0.9}],
+        "flatness_paired_2d": {"wcsph": {"max_over_min_median": 1.4, "date": "2026-12-19"}}}
+    rows = [{"method": "isph", "dimension": 2, "us_per_particle_step": 3.0},
+            {"method": "isph", "dimension": 2, "us_per_particle_step": 1.5},
+            {"method": "isph", "dimension": 3, "us_per_particle_step": 9.0}]
+    report = bench.merge_throughput(old, rows, ["isph"], "float32", {}, {"isph": {"max_over_min_median": 1.7}})
+    assert report["flatness_max_over_min_2d"] == pytest.approx({"wcsph": 1.5, "isph": 2.0})  # 2D rows only
+    paired = report["flatness_paired_2d"]
+    assert paired["wcsph"] == {"max_over_min_median": 1.4, "date": "2026-12-19"}  # kept, with its own date
+    assert paired["isph"]["max_over_min_median"] == 1.7 and paired["isph"]["date"] == bench.machine()["date"]
+
+
 @pytest.mark.parametrize("reason,kind", [
     (None, "stable"), ("non-finite position or velocity", "NaN"), ("particle left the domain", "left domain"),
     ("fluid particle crossed a wall", "through wall"), ("pressure solve did not converge (relative residual 1)", "CG"),
