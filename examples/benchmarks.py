@@ -1044,22 +1044,30 @@ def paired_rounds(rounds: int, t_end: float, work: Path, dtype: str) -> dict | N
                 got[who] = {"wall_time_s": r["wall_time_s"], "steps": r["steps"], "returncode": r["returncode"]}
             else:
                 got[who] = _vsph_process(t_end, work / "pair_vsph", dtype)
-        ok = got["dfsph"]["returncode"] == 0 and "run_time_s" in got["vsph"] and got["vsph"].get("status") == "ok"
         row = {"round": k + 1, "order": list(order), "dfsph": got["dfsph"], "vsph_jax": got["vsph"]}
-        if ok:
-            row["ratio_run"] = got["vsph"]["run_time_s"] / got["dfsph"]["wall_time_s"]
-            row["ratio_process"] = got["vsph"]["process_wall_s"] / got["dfsph"]["wall_time_s"]
         rows.append(row)
         print("paired round", json.dumps(row), flush=True)
+    return {"command": "vsph " + " ".join(PAIRED_COMMAND) + f" --t-end {t_end:g} --dtype {dtype}",
+            "against": "SPlisHSPlasH DFSPH, its whole process (scene set-up included)"} | summarise_pairs(rows)
+
+
+def summarise_pairs(rows: list) -> dict:
+    """Per round (``{"dfsph": {"wall_time_s", "returncode"}, "vsph_jax": {"run_time_s", "process_wall_s", "status"}}``)
+    our run time and our whole process over DFSPH's process, and the medians over the rounds where both ran to the
+    end (a failed round is kept in ``rounds``, without ratios, and left out of the medians)."""
+    rows = [dict(r) for r in rows]
+    for r in rows:
+        d, v = r["dfsph"], r["vsph_jax"]
+        if d.get("returncode") == 0 and "run_time_s" in v and v.get("status") == "ok":
+            r["ratio_run"] = v["run_time_s"] / d["wall_time_s"]
+            r["ratio_process"] = v["process_wall_s"] / d["wall_time_s"]
     good = [r for r in rows if "ratio_run" in r]
 
     def med(key, who=None):
         vals = [r[who][key] if who else r[key] for r in good]
         return float(np.median(vals)) if vals else None
 
-    return {"command": "vsph " + " ".join(PAIRED_COMMAND) + f" --t-end {t_end:g} --dtype {dtype}",
-            "against": "SPlisHSPlasH DFSPH, its whole process (scene set-up included)", "rounds": rows,
-            "median_ratio_run": med("ratio_run"), "median_ratio_process": med("ratio_process"),
+    return {"rounds": rows, "median_ratio_run": med("ratio_run"), "median_ratio_process": med("ratio_process"),
             "median_vsph_run_time_s": med("run_time_s", "vsph_jax"),
             "median_vsph_process_s": med("process_wall_s", "vsph_jax"),
             "median_dfsph_wall_time_s": med("wall_time_s", "dfsph")}

@@ -69,6 +69,21 @@ def test_paired_flatness_is_the_median_of_each_rounds_max_over_min(bench):
         bench.paired_flatness_of({1000: [1.0]})
 
 
+def test_paired_rounds_take_the_median_of_the_rounds_that_ran(bench):
+    def row(dfsph, run, process, status="ok", code=0):
+        return {"dfsph": {"wall_time_s": dfsph, "returncode": code},
+                "vsph_jax": {"run_time_s": run, "process_wall_s": process, "status": status}}
+
+    rows = [row(2.0, 2.2, 8.0), row(4.0, 3.0, 9.0), row(2.5, 2.5, 7.5), row(2.0, 1.0, 5.0, status="failed")]
+    got = bench.summarise_pairs(rows)
+    ratios = [r.get("ratio_run") for r in got["rounds"]]
+    assert ratios[:3] == pytest.approx([1.1, 0.75, 1.0]) and ratios[3] is None
+    assert got["median_ratio_run"] == pytest.approx(1.0)  # of 1.1, 0.75, 1.0: the failed round left out
+    assert got["median_ratio_process"] == pytest.approx(3.0)  # 4.0, 2.25, 3.0
+    assert got["median_dfsph_wall_time_s"] == pytest.approx(2.5) and got["median_vsph_run_time_s"] == pytest.approx(2.5)
+    assert bench.summarise_pairs([row(2.0, 1.0, 5.0, code=1)])["median_ratio_run"] is None
+
+
 def test_throughput_merge_keeps_the_other_methods_paired_flatness(bench):
     old = {"machine": {"date": "2026-12-19"}, "rows": [
         {"method": "wcsph", "dimension": 2, "us_per_particle_step": 0.6},
