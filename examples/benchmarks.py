@@ -449,6 +449,37 @@ class _Counter:
     calls = 0
 
 
+def _start_process(dtype: str) -> None:
+    """The start of a benchmark's own process (see throughput): XLA's freed host buffers kept for reuse, as the vsph
+    command does, before the first computation, and JAX's 64-bit mode for float64."""
+    from vsph_jax.hostmemory import keep_freed_memory
+
+    keep_freed_memory()
+    import jax
+
+    if dtype == "float64":
+        jax.config.update("jax_enable_x64", True)
+
+
+def _chunk_steps(steps: int, n: int) -> int:
+    """Steps per timed chunk at ``n`` particles per unit length: fewer for the largest sizes."""
+    return steps if n < 200 else max(2, steps // 3)
+
+
+def _row_in_fresh_process(call: str, timeout: float) -> dict:
+    """``benchmarks.<call>`` (a dict) run in a fresh Python process; ``{"error": ...}`` if it failed or timed out."""
+    code = (f"import json, sys; sys.path.insert(0, {str(HERE)!r}); import benchmarks as b; "
+            f"print('ROW', json.dumps(b.{call}))")
+    try:
+        proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=timeout)
+    except subprocess.TimeoutExpired:
+        return {"error": f"timed out after {timeout:g} s"}
+    line = [x for x in proc.stdout.splitlines() if x.startswith("ROW ")]
+    if proc.returncode != 0 or not line:
+        return {"error": (proc.stderr.strip().splitlines() or ["?"])[-1]}
+    return json.loads(line[0][4:])
+
+
 def _throughput_case(method: str, n: int, dim: int, steps: int, dtype: str) -> dict:
     """The dam break from rest at ``n`` particles per unit length: its set-up, neighbour list, the state after the
     starting pressure and the compiled chunk of ``steps`` steps (the throughput's measured function)."""
@@ -500,17 +531,10 @@ def _paired_flatness(method: str, sizes: list, steps: int, rounds: int, dtype: s
     the microseconds per particle-step, and the median over the rounds. A slow phase of the machine then falls on
     every size of a round alike, where the per-size processes of :func:`throughput` meet it at different times (the
     same size moved by up to 1.7 times between sweeps)."""
-    from vsph_jax.hostmemory import keep_freed_memory
-
-    keep_freed_memory()
-    import jax
-
-    if dtype == "float64":
-        jax.config.update("jax_enable_x64", True)
-
+    _start_process(dtype)
     cases = []
     for n in sizes:
-        chunk_steps = steps if n < 200 else max(2, steps // 3)  # as throughput's per-size processes
+        chunk_steps = _chunk_steps(steps, n)  # as throughput's per-size processes
         c = _throughput_case(method, n, 2, chunk_steps, dtype)
 
         def sample(timed=c["sample"], k=chunk_steps, p=c["particles"]):  # microseconds per particle-step
@@ -548,13 +572,8 @@ def _measure_throughput(method: str, n: int, dim: int, steps: int, repeats: int,
     one compiled chunk of ``steps`` steps, each from the same starting state, after one untimed call."""
     import resource
 
-    from vsph_jax.hostmemory import keep_freed_memory
-
-    keep_freed_memory()  # as the vsph command does (its own process: before the first computation)
+    _start_process(dtype)
     import jax
-
-    if dtype == "float64":  # a fresh process (see throughput): its own 64-bit mode
-        jax.config.update("jax_enable_x64", True)
 
     case = _throughput_case(method, n, dim, steps, dtype)
     setup, system, nbrs, dt, build = case["setup"], case["system"], case["nbrs"], case["dt"], case["build"]
@@ -632,20 +651,10 @@ def throughput(args) -> dict:
         for method in args.methods:
             for n in sizes[method] + [("3d", three_d)]:
                 dim, res = (3, n[1]) if isinstance(n, tuple) else (2, n)
-                steps_here = steps if res < 200 else max(2, steps // 3)
-                code = (f"import json, sys; sys.path.insert(0, {str(HERE)!r}); import benchmarks as b; "
-                        f"print('ROW', json.dumps(b._measure_throughput({method!r}, {res}, {dim}, {steps_here}, "
-                        f"{repeats}, {args.dtype!r}, {min_seconds})))")
-                try:
-                    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=400)
-                    line = [x for x in proc.stdout.splitlines() if x.startswith("ROW ")]
-                    if proc.returncode != 0 or not line:
-                        row = {"method": method, "dimension": dim, "resolution": res,
-                               "error": (proc.stderr.strip().splitlines() or ["?"])[-1]}
-                    else:
-                        row = json.loads(line[0][4:])
-                except subprocess.TimeoutExpired:
-                    row = {"method": method, "dimension": dim, "resolution": res, "error": "timed out after 400 s"}
+                row = _row_in_fresh_process(f"_measure_throughput({method!r}, {res}, {dim}, "
+                                            f"{_chunk_steps(steps, res)}, {repeats}, {args.dtype!r}, {min_seconds})", 400)
+                if "error" in row:
+                    row = {"method": method, "dimension": dim, "resolution": res, "error": row["error"]}
                 runs.setdefault((method, dim, res), []).append(row)
                 print(f"sweep {sweep + 1}/{sweeps}", json.dumps(row), flush=True)
     rows = []
@@ -665,13 +674,8 @@ def throughput(args) -> dict:
     paired = {}
     rounds, seconds = (2, 0.0) if args.small else (7, 0.4)
     for method in args.methods:
-        code = (f"import json, sys; sys.path.insert(0, {str(HERE)!r}); import benchmarks as b; "
-                f"print('ROW', json.dumps(b._paired_flatness({method!r}, {sizes[method]!r}, {steps}, {rounds}, "
-                f"{args.dtype!r}, {seconds})))")
-        proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=1200)
-        line = [x for x in proc.stdout.splitlines() if x.startswith("ROW ")]
-        paired[method] = (json.loads(line[0][4:]) if proc.returncode == 0 and line
-                          else {"error": (proc.stderr.strip().splitlines() or ["?"])[-1]})
+        paired[method] = _row_in_fresh_process(f"_paired_flatness({method!r}, {sizes[method]!r}, {steps}, {rounds}, "
+                                               f"{args.dtype!r}, {seconds})", 1200)
         print("paired flatness", json.dumps(paired[method]), flush=True)
     first = _first_step_time()
     print("first step:", first, flush=True)
@@ -1004,6 +1008,8 @@ def _pysph_tgv_errors(out: str) -> dict:
     return _pysph_json(code)
 
 
+#: SPlisHSPlasH's runs of the dam break: (its simulationMethod id, cflMaxTimeStepSize)
+DFSPH_RUN, IISPH_RUN = (4, 0.005), (3, 0.001)
 #: the ``vsph run`` command whose wall time the paired rounds set against DFSPH's (the ``cfl`` row of the peers' runs)
 PAIRED_COMMAND = ["run", "dam_break_splishsplash", "--method", "isph", "--set", "projection=standard", "--adaptive",
                   "--cfl", str(CFL_ADAPTIVE), "--no-vtk", "--no-progress"]
@@ -1040,7 +1046,7 @@ def paired_rounds(rounds: int, t_end: float, work: Path, dtype: str) -> dict | N
         got = {}
         for who in order:
             if who == "dfsph":
-                r = _splishsplash(4, 0.005, work / "pair_dfsph", t_end)
+                r = _splishsplash(*DFSPH_RUN, work / "pair_dfsph", t_end)
                 got[who] = {"wall_time_s": r["wall_time_s"], "steps": r["steps"], "returncode": r["returncode"]}
             else:
                 got[who] = _vsph_process(t_end, work / "pair_vsph", dtype)
@@ -1095,7 +1101,7 @@ def peers(args) -> dict:
         results["vsph_jax"].append(_strip(r) | {"front": [{"time": x["time"], "front": x["front"]}
                                                           for x in r["frames"]]})
         _say(r)
-    for method_id, max_dt in (((4, 0.005), (3, 0.001)) if dam else ()):
+    for method_id, max_dt in ((DFSPH_RUN, IISPH_RUN) if dam else ()):
         r = _splishsplash(method_id, max_dt, work / f"splash_{method_id}", t_end)
         if r is None:
             print("SPlisHSPlasH not installed (run with --install); skipped", flush=True)
