@@ -87,8 +87,12 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--small", action="store_true")
     ap.add_argument("--one", nargs=4, metavar=("N_SIDE", "FORMAT", "STEPS", "REPEATS"), help=argparse.SUPPRESS)
-    ap.add_argument("--out", default=str(HERE / "results" / "bench_explicit.json"))
+    ap.add_argument("--out", default=None, help="the JSON (default examples/results/bench_explicit.json; "
+                                                "runs/small/bench_explicit.json with --small)")
     args = ap.parse_args()
+    if args.out is None:  # --small's figures mean nothing: never over the committed records (README, "Validation")
+        args.out = str(Path("runs") / "small" / "bench_explicit.json" if args.small
+                       else HERE / "results" / "bench_explicit.json")
     from vsph_jax.hostmemory import keep_freed_memory
     keep_freed_memory()  # XLA's freed host buffers kept for reuse, before the first computation
     if args.one:

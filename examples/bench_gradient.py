@@ -67,8 +67,11 @@ def main(argv=None):
     p.add_argument("--method", choices=("wcsph", "isph"), default="wcsph",
                    help="isph: the projection's standard form with shifting (the settings that keep the vortex "
                         "running), CG tol 1e-8, default adjoint only")
-    p.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results")
+    p.add_argument("--out", type=Path, default=None,
+                   help="output folder (default examples/results; runs/small with --small)")
     args = p.parse_args(argv)
+    if args.out is None:  # --small's figures mean nothing: never over the committed records (README, "Validation")
+        args.out = Path("runs") / "small" if args.small else Path(__file__).resolve().parent / "results"
     from vsph_jax.hostmemory import keep_freed_memory
     keep_freed_memory()  # XLA's freed host buffers kept for reuse, before the first computation
     side = args.side or (10 if args.small else 20)

@@ -1229,8 +1229,11 @@ def main(argv=None):
                                                            "cases') runs of the existing OUT/bench_<what>.json")
     ap.add_argument("--from-json", action="store_true", help="chart: recompute errors and the picture from the "
                                                                  "runs in OUT/bench_chart.json")
-    ap.add_argument("--out", type=Path, default=RESULTS)
+    ap.add_argument("--out", type=Path, default=None,
+                    help="output folder (default examples/results; runs/small with --small)")
     args = ap.parse_args(argv)
+    if args.out is None:  # --small's figures mean nothing: never over the committed records (README, "Validation")
+        args.out = Path("runs") / "small" if args.small else RESULTS
     if args.pairs is None:
         args.pairs = 1 if args.small else 7
     if args.pairs < 0:

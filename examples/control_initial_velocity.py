@@ -42,8 +42,11 @@ def main(argv=None) -> int:
     p.add_argument("--iterations", type=int, default=20)
     p.add_argument("--tolerance", type=positive, default=None, help="allowed centroid miss (m); default dx / 4")
     p.add_argument("--small", action="store_true")
-    p.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results")
+    p.add_argument("--out", type=Path, default=None,
+                   help="output folder (default examples/results; runs/small with --small)")
     args = p.parse_args(argv)
+    if args.out is None:  # --small's figures mean nothing: never over the committed records (README, "Validation")
+        args.out = Path("runs") / "small" if args.small else Path(__file__).resolve().parent / "results"
     from vsph_jax.hostmemory import keep_freed_memory
     keep_freed_memory()  # XLA's freed host buffers kept for reuse, before the first computation
     dx = 0.04 if args.small else 0.02

@@ -8,7 +8,7 @@ value misses the truth by more than --tolerance (relative, default 1 %).
     python examples/identify_viscosity.py --true 0.01 --noise 0.005 --guess 0.03
     python examples/identify_viscosity.py --small          # the size the test suite runs
 
-Writes identify_viscosity.json and identify_viscosity.png to --out (default examples/results).
+Writes identify_viscosity.json and identify_viscosity.png to --out (default examples/results; runs/small with --small).
 """
 from __future__ import annotations
 
@@ -56,8 +56,11 @@ def parse(argv):
     p.add_argument("--tolerance", type=positive, default=0.01, help="relative tolerance on the recovered value")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--small", action="store_true", help="a 10 x 10 vortex and fewer steps (the tests' size)")
-    p.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results")
+    p.add_argument("--out", type=Path, default=None,
+                   help="output folder (default examples/results; runs/small with --small)")
     args = p.parse_args(argv)
+    if args.out is None:  # --small's figures mean nothing: never over the committed records (README, "Validation")
+        args.out = Path("runs") / "small" if args.small else Path(__file__).resolve().parent / "results"
     if args.iterations < 1:
         p.error(f"--iterations must be >= 1, got {args.iterations}")
     return args

@@ -22,7 +22,7 @@ is less so. Frames come at window / samples; the step is the frame interval over
 
 One command per run: ``vsph run cavity_re100 --method wcsph``. Writes
 ``examples/results/validate_cavity_<scene>_<method>.json`` and ``.png``; ``--small`` runs a
-coarse box for a short time (for the test suite; no tolerance then).
+coarse box for a short time (for the test suite; no tolerance then; into ``runs/small`` unless ``--out`` says).
 """
 from __future__ import annotations
 
@@ -71,8 +71,11 @@ def main(argv=None):
     ap.add_argument("--small", action="store_true", help="dx = 1/20 to t = 0.5 s")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="scene override as for `vsph run --set` (e.g. projection=standard); repeatable")
-    ap.add_argument("--out", type=Path, default=HERE / "results")
+    ap.add_argument("--out", type=Path, default=None,
+                    help="output folder (default examples/results; runs/small with --small)")
     args = ap.parse_args(argv)
+    if args.out is None:  # --small's figures mean nothing: never over the committed records (README, "Validation")
+        args.out = Path("runs") / "small" if args.small else HERE / "results"
     import jax
 
     if args.dtype == "float64":  # JAX's 64-bit mode before any computation (scenes.build refuses float64 without it)

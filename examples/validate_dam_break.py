@@ -19,7 +19,7 @@ deviations are an envelope, not a target of zero.
 Each run is one command: ``vsph run dam_break --method isph --dx DX --t-end T``.
 
 Writes ``examples/results/validate_dam_break_<method>.json`` and ``.png``. ``--small`` runs two
-coarse resolutions to a short time (for the test suite).
+coarse resolutions to a short time (for the test suite), into ``runs/small`` unless ``--out`` says.
 """
 from __future__ import annotations
 
@@ -94,10 +94,13 @@ def main(argv=None):
     ap.add_argument("--dtype", default="float32", choices=("float32", "float64"))
     ap.add_argument("--splishsplash", action="store_true", help="also run SPlisHSPlasH's geometry (4,851 particles)")
     ap.add_argument("--small", action="store_true", help="two coarse resolutions to t = 0.3 s")
-    ap.add_argument("--out", type=Path, default=HERE / "results")
+    ap.add_argument("--out", type=Path, default=None,
+                    help="output folder (default examples/results; runs/small with --small)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="scene field override for every run, as vsph run --set (e.g. constraint=position)")
     args = ap.parse_args(argv)
+    if args.out is None:  # --small's figures mean nothing: never over the committed records (README, "Validation")
+        args.out = Path("runs") / "small" if args.small else HERE / "results"
     import jax
 
     if args.dtype == "float64":  # JAX's 64-bit mode before any computation (scenes.build refuses float64 without it)

@@ -12,7 +12,7 @@ at tau = nu t / L^2 in {0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1}; the series is cross
 
 One command per run: ``vsph run poiseuille --method wcsph``. Writes
 ``examples/results/validate_poiseuille_<method>.json`` and ``.png``; ``--small`` runs a coarse
-channel to tau = 0.1 (for the test suite); exits 1 if the error exceeds ``--tolerance``.
+channel to tau = 0.1 (for the test suite, into ``runs/small`` unless ``--out`` says); exits 1 if the error exceeds ``--tolerance``.
 """
 from __future__ import annotations
 
@@ -61,8 +61,11 @@ def main(argv=None):
     ap.add_argument("--tolerance", type=float, default=0.03, help="allowed max error / steady centreline speed")
     ap.add_argument("--cg-tol", type=float, default=None, help="projection: CG relative tolerance")
     ap.add_argument("--small", action="store_true", help="10 particles across, to tau = 0.1")
-    ap.add_argument("--out", type=Path, default=HERE / "results")
+    ap.add_argument("--out", type=Path, default=None,
+                    help="output folder (default examples/results; runs/small with --small)")
     args = ap.parse_args(argv)
+    if args.out is None:  # --small's figures mean nothing: never over the committed records (README, "Validation")
+        args.out = Path("runs") / "small" if args.small else HERE / "results"
     from vsph_jax.hostmemory import keep_freed_memory
     keep_freed_memory()  # XLA's freed host buffers kept for reuse, before the first computation
     import jax

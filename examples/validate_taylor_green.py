@@ -8,7 +8,8 @@ error relative to the analytic field, up to ``--t-end``. A run that fails (the s
 converging) is a result: its time and reason are recorded and the script goes on.
 
 One command per run: ``vsph run taylor_green --method wcsph --dx 0.02``. Writes
-``examples/results/validate_taylor_green.json`` and ``.png``; ``--small`` runs 20 x 20 to t = 0.2.
+``examples/results/validate_taylor_green.json`` and ``.png``; ``--small`` runs 20 x 20 to t = 0.2,
+into ``runs/small`` unless ``--out`` says.
 """
 from __future__ import annotations
 
@@ -58,8 +59,11 @@ def main(argv=None):
     ap.add_argument("--small", action="store_true")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="scene override, e.g. --set shifting=0.1 --set perturbation=0.001 --set projection=standard")
-    ap.add_argument("--out", type=Path, default=HERE / "results")
+    ap.add_argument("--out", type=Path, default=None,
+                    help="output folder (default examples/results; runs/small with --small)")
     args = ap.parse_args(argv)
+    if args.out is None:  # --small's figures mean nothing: never over the committed records (README, "Validation")
+        args.out = Path("runs") / "small" if args.small else HERE / "results"
     import jax
 
     if args.dtype == "float64":  # JAX's 64-bit mode before any computation (scenes.build refuses float64 without it)

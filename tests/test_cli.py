@@ -30,9 +30,16 @@ def test_list():
 
 def test_run_writes_outputs(tmp_path):
     out = tmp_path / "run"
+    # what an earlier, longer run left there: its later frames and failure frame go, its checkpoint stays
+    (out / "frames").mkdir(parents=True)
+    stale = [out / "frames" / "frame_00009.npz", out / "frames" / "frame_00009.vtu", out / "frames" / "last_good.npz"]
+    for path in stale + [out / "checkpoint.npz", out / "frames" / "notes.txt"]:
+        path.write_text("earlier run")
     r = _vsph("run", "dam_break", "--dx", "0.1", "--t-end", "0.1", "--out", str(out), "--no-progress",
               "--frame-interval", "0.05")
     assert r.returncode == 0, r.stderr
+    assert not any(path.exists() for path in stale)
+    assert (out / "checkpoint.npz").read_text() == "earlier run" and (out / "frames" / "notes.txt").exists()
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "ok" and summary["method"] == "wcsph" and summary["steps"] > 0
     assert summary["particles"]["fluid"] == 200
@@ -46,6 +53,15 @@ def test_run_writes_outputs(tmp_path):
     mesh = meshio.read(sorted((out / "frames").glob("*.vtu"))[-1])
     assert mesh.points.shape[0] == summary["particles"]["total"]
     assert (out / "final.png").stat().st_size > 1000
+
+
+def test_debug_flag_before_or_after_the_command():
+    from vsph_jax.cli import _parser
+
+    assert _parser().parse_args(["run", "dam_break", "--debug"]).debug
+    assert _parser().parse_args(["--debug", "run", "dam_break"]).debug
+    assert _parser().parse_args(["--debug", "list"]).debug and _parser().parse_args(["list", "--debug"]).debug
+    assert not _parser().parse_args(["run", "dam_break"]).debug
 
 
 def test_run_bad_input_one_line_error(tmp_path):
@@ -108,6 +124,9 @@ def test_bad_input_through_the_cli(tmp_path, capsys):
     outside = tmp_path / "outside.toml"
     outside.write_text('[scene]\nbase = "dam_break"\nfluid_blocks = [[[-0.5, 0], [1, 2]]]\n')
     out = str(tmp_path / "out")
+    earlier = tmp_path / "out" / "frames" / "frame_00003.npz"  # an earlier run's output: bad input must not remove it
+    earlier.parent.mkdir(parents=True)
+    earlier.write_text("earlier run")
     cases = [
         (["dam_brake"], ["unknown scene 'dam_brake'", "did you mean 'dam_break'"]),
         (["dam_break", "--set", "viscosty=0.1"], ["'viscosty'", "did you mean 'viscosity'"]),
@@ -138,5 +157,6 @@ def test_bad_input_through_the_cli(tmp_path, capsys):
         err = capsys.readouterr().err
         assert code == 2, (args, err)
         assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, (args, err)
+        assert earlier.exists(), args
         for text in expected:
             assert text in err, (args, text, err)

@@ -86,7 +86,10 @@ def test_toml_scene(tmp_path):
     based = tmp_path / "based.toml"
     based.write_text('[scene]\nbase = "dam_break"\ndx = 0.2\nt_end = 0.1\n')
     s2 = scenes.load_toml(based)
-    assert s2.dx == 0.2 and s2.name == "dam_break"
+    assert s2.dx == 0.2 and s2.name == "based"  # its own scene, named after its file (its outputs' folder)
+    named = tmp_path / "other.toml"
+    named.write_text('[scene]\nbase = "dam_break"\nname = "mine"\n')
+    assert scenes.load_toml(named).name == "mine"
 
 
 @pytest.mark.parametrize("changes, match", [

@@ -26,15 +26,19 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="vsph", description="Differentiable variational SPH (Kulasegaram & Bonet).")
     p.add_argument("--debug", action="store_true", help="show tracebacks on errors")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
-    sub.add_parser("list", help="list the scenes")
+    listing = sub.add_parser("list", help="list the scenes")
     run = sub.add_parser("run", help="run a scene")
+    for command in (listing, run):  # `vsph run ... --debug` too; SUPPRESS: an absent flag leaves `vsph --debug` alone
+        command.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show tracebacks on errors")
     run.add_argument("scene", nargs="?", default=None,
                      help="a preset name (see 'vsph list') or a scene .toml file (optional with --resume)")
     run.add_argument("--method", default=None, choices=["wcsph", "isph"],
                      help="wcsph (default): explicit weakly compressible (eq. 10); isph: the projection")
     run.add_argument("--dx", type=float, help="particle spacing (m)")
     run.add_argument("--t-end", type=float, help="end time (s)")
-    run.add_argument("--out", default=None, help="output folder (default runs/SCENE, or the --resume folder)")
+    run.add_argument("--out", default=None, help="output folder (default runs/SCENE: the preset's name, a .toml file's "
+                                                 "own name; or the --resume folder); a new run there replaces the "
+                                                 "frames, summary and PNG an earlier run left")
     run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                      help="override a scene field, e.g. --set viscosity=0.02 (repeatable)")
     run.add_argument("--dtype", default=None, choices=["float32", "float64"], help="default float32")
@@ -235,6 +239,8 @@ def _run(args) -> int:
     start = "" if ckpt is None else f", resuming from step {int(ckpt.state['step'])}, t = {float(ckpt.state['time']):.6g} s"
     print(f"vsph: {scene.name}: {setup.n_fluid} fluid + {setup.n_wall} wall particles, "
           f"method {method}, dt <= {setup.dt:.3g} s, to t = {scene.t_end} s -> {out}{start}", file=sys.stderr)
+    if ckpt is None:  # a new run, its input checked (build): an earlier run's later frames, PNG, summary would be stale
+        vio.remove_run_outputs(out)
     last = {}
 
     def on_frame(i, frame):
@@ -264,6 +270,11 @@ def _run(args) -> int:
             summary.setdefault("last_good", {})["checkpoint"] = "last_good_checkpoint.npz"
         vio.write_summary(out, summary)
         print(f"vsph: run failed: {err}; last good state and summary written to {out}", file=sys.stderr)
+        if method == "isph" and scene.projection == "central":
+            print("vsph: hint: the paper's velocity-level form (projection = \"central\", the default) is the least "
+                  "robust of the projection's forms (it stops at the dam break's far-wall impact and loses the "
+                  "Taylor-Green vortex within 0.1 s); the validation runs use the standard form, --set "
+                  "projection=standard, with --adaptive (README, \"The projection\", \"Validation\")", file=sys.stderr)
         return 3
     summary = dict(result.summary)
     summary["dtype"] = options["dtype"]

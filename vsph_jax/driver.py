@@ -574,10 +574,12 @@ def simulate(
                     f"(capacity {capacity})", int(s.step), float(s.time), last_good_state=s)
             nb = search.reallocate(s.position, new_nb, tries)  # grows what ran out (NeighborSearch.reallocate)
             reason = overflow_reason(new_nb) or "not recorded in the list's error bits"
-            log.warning("neighbour list overflowed (%s) in the chunk from step %d (t = %.6g); reallocated "
-                        "(slots %d -> %d, cell list %s -> %s a cell) and redid the chunk, compiled anew (larger "
-                        "scene fields neighbor_capacity, now %g for %s, for the slots, cell_capacity, now %g, for "
-                        "the cell list avoid it)", reason, int(s.step), float(s.time),
+            # a note, not a fault: nothing is lost, the chunk is redone with the larger list (one recompilation)
+            log.warning("the neighbour list ran out of room (%s) in the chunk from step %d (t = %.6g): the chunk was "
+                        "redone with a larger list (slots %d -> %d, cell list %s -> %s a cell), after a "
+                        "recompilation; no result is lost. To start with the room and skip the recompilation, raise "
+                        "the scene's neighbor_capacity (now %g for %s) for the slots, cell_capacity (now %g) for the "
+                        "cell list", reason, int(s.step), float(s.time),
                         capacity, int(np.shape(nb.idx)[-1]), new_nb.cell_list_capacity, nb.cell_list_capacity,
                         setup.neighbor_capacity, method, setup.cell_capacity)
 

@@ -33,6 +33,22 @@ def check_output_dir(path) -> Path:
     return path
 
 
+def remove_run_outputs(out_dir) -> list[Path]:
+    """Remove what an earlier run left in ``out_dir`` that a new run may not overwrite: its frames
+    (``frames/frame_*.npz``, ``.vtu``: a longer run's beyond this one's last), ``frames/last_good.npz`` and
+    ``final.png`` (a failed new run writes no PNG), and ``summary.json``. Checkpoints (``checkpoint.npz``,
+    ``last_good_checkpoint.npz``) are kept: they are work a user may resume. Returns the removed paths."""
+    out_dir = Path(out_dir)
+    found = [out_dir / "final.png", out_dir / "summary.json", out_dir / "frames" / "last_good.npz"]
+    found += sorted((out_dir / "frames").glob("frame_[0-9]*.npz")) + sorted((out_dir / "frames").glob("frame_[0-9]*.vtu"))
+    removed = []
+    for path in found:
+        if path.is_file():
+            path.unlink()
+            removed.append(path)
+    return removed
+
+
 def atomic_write(path, write_fn) -> Path:
     """Call ``write_fn(tmp_path)``, fsync the file, rename it to ``path`` and fsync the folder.
 

@@ -28,8 +28,10 @@ References:
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
+import warnings
 from typing import Callable
 
 import equinox as eqx
@@ -468,7 +470,7 @@ class NeighborSearch(eqx.Module):
     def _allocate_internal(self, internal: jax.Array, extra_capacity: int = 0) -> NeighborList:
         if self.format == "dense" and self.cell_list:
             return self._allocate_dense(internal, extra_capacity)
-        with jax.numpy_rank_promotion("allow"):  # jax-md relies on implicit rank promotion
+        with jax.numpy_rank_promotion("allow"), _jax_md_int64_scatter():  # jax-md relies on implicit rank promotion
             return self._fns.allocate(internal, extra_capacity=extra_capacity)
 
     def reallocate(self, position: jax.Array, overflowed: NeighborList, tries: int) -> NeighborList:
@@ -565,7 +567,7 @@ class NeighborSearch(eqx.Module):
         def rebuild(nb):
             if dense:
                 return self._rebuild_dense(internal, nb)
-            with jax.numpy_rank_promotion("allow"):
+            with jax.numpy_rank_promotion("allow"), _jax_md_int64_scatter():
                 return self._fns.update(internal, nb)
 
         if self.skin == 0:
@@ -652,6 +654,18 @@ class NeighborSearch(eqx.Module):
         err = nbrs.error.update(pec.CELL_LIST_OVERFLOW, cl.did_buffer_overflow)
         err = err.update(pec.NEIGHBOR_LIST_OVERFLOW, lost)
         return dataclasses.replace(nbrs, idx=idx, reference_position=internal, error=err)
+
+
+@contextlib.contextmanager
+def _jax_md_int64_scatter():
+    """Silence one FutureWarning of jax-md's own code, and only it: under JAX's 64-bit mode its dense list without a
+    cell list (``partition.prune_neighbor_list_dense``: ``out_idx.at[p_index, index].set(idx)``) scatters int64 ids
+    into its int32 list, which JAX (0.10) warns "will result in an error" in a future release. The list is right (the
+    ids fit in int32); if a JAX release makes it an error, that jax-md path (small boxes, sparse lists, float64)
+    needs our own prune, as the dense list with a cell list has (:meth:`NeighborSearch._rebuild_dense`)."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="scatter inputs have incompatible types", category=FutureWarning)
+        yield
 
 
 def _cell_box(space: Space) -> np.ndarray:

@@ -26,6 +26,7 @@ import math
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -491,7 +492,8 @@ def scene_from_dict(values: dict, source: str = "scene") -> Scene:
 
 
 def load_toml(path) -> Scene:
-    """Read a scene from a TOML file: a ``[scene]`` table, optionally ``base = "preset"``."""
+    """Read a scene from a TOML file: a ``[scene]`` table, optionally ``base = "preset"`` (the preset with the table's
+    keys changed, named after the file, ``tank.toml`` -> ``"tank"``, unless the table gives a ``name``)."""
     try:
         with open(path, "rb") as fh:
             data = tomllib.load(fh)
@@ -505,8 +507,8 @@ def load_toml(path) -> Scene:
     base = table.pop("base", None)
     if base is not None and not isinstance(base, str):
         raise SceneError(f"scene file {str(path)!r}: base={base!r} is invalid; expected a preset name (a string)")
-    if base is not None:
-        return apply_overrides(preset(base), table)
+    if base is not None:  # a scene of its own: named after its file unless it says (its outputs' default folder)
+        return apply_overrides(preset(base), {"name": Path(path).stem} | table)
     fields = {f.name for f in dataclasses.fields(Scene)}
     for key in table:
         if key not in fields:
