@@ -575,11 +575,11 @@ def simulate(
             nb = search.reallocate(s.position, new_nb, tries)  # grows what ran out (NeighborSearch.reallocate)
             reason = overflow_reason(new_nb) or "not recorded in the list's error bits"
             # a note, not a fault: nothing is lost, the chunk is redone with the larger list (one recompilation)
-            log.warning("the neighbour list ran out of room (%s) in the chunk from step %d (t = %.6g): the chunk was "
-                        "redone with a larger list (slots %d -> %d, cell list %s -> %s a cell), after a "
-                        "recompilation; no result is lost. To start with the room and skip the recompilation, raise "
-                        "the scene's neighbor_capacity (now %g for %s) for the slots, cell_capacity (now %g) for the "
-                        "cell list", reason, int(s.step), float(s.time),
+            log.warning("neighbour list overflowed (%s) in the chunk from step %d (t = %.6g), which was redone with a "
+                        "larger list (slots %d -> %d, cell list %s -> %s a cell) after a recompilation: no result is "
+                        "lost. To start with the room and skip the recompilation, raise the scene's "
+                        "neighbor_capacity (now %g for %s) for the slots, cell_capacity (now %g) for the cell list",
+                        reason, int(s.step), float(s.time),
                         capacity, int(np.shape(nb.idx)[-1]), new_nb.cell_list_capacity, nb.cell_list_capacity,
                         setup.neighbor_capacity, method, setup.cell_capacity)
 
