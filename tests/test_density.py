@@ -94,6 +94,29 @@ def test_pairs_beyond_support_are_masked():
     np.testing.assert_allclose(np.asarray(loose), np.asarray(tight), rtol=1e-14)
 
 
+def test_jax_md_lists_raise_no_future_warning_under_x64():
+    """jax-md's dense list without a cell list (a box under three cutoffs a side) scatters int64 ids into its int32
+    list under JAX's 64-bit mode, which JAX warns will become an error: neighbors._jax_md_int64_scatter silences that
+    one warning around jax-md's allocate and update, and the list is still jax-md's (every pair within reach)."""
+    import warnings
+
+    rng = np.random.default_rng(1)
+    pos = jnp.asarray(rng.uniform(0, 0.25, size=(40, 2)))
+    space = make_space([0.0, 0.0], [0.25, 0.25], [True, True], margin=0.0)
+    search = neighbor_search(space, 0.1, 0.02)
+    assert not search.cell_list and jax.config.jax_enable_x64
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", FutureWarning)
+        nbrs = search.allocate(pos)
+        nbrs = jax.jit(search.update)(pos + 0.02, nbrs)
+    d = np.asarray(pos + 0.02)[:, None] - np.asarray(pos + 0.02)[None]
+    d -= 0.25 * np.round(d / 0.25)
+    within = (np.linalg.norm(d, axis=-1) < 0.12) & ~np.eye(40, dtype=bool)
+    idx = np.asarray(nbrs.idx)
+    for i in range(40):
+        assert set(idx[i][idx[i] < 40]) == set(np.flatnonzero(within[i])), i
+
+
 @pytest.mark.parametrize("dim", [2, 3])
 @pytest.mark.parametrize("fmt", ["dense", "sparse"])
 def test_density_jacobian_equals_autodiff(dim, fmt):

@@ -661,8 +661,8 @@ def _jax_md_int64_scatter():
     """Silence one FutureWarning of jax-md's own code, and only it: under JAX's 64-bit mode its dense list without a
     cell list (``partition.prune_neighbor_list_dense``: ``out_idx.at[p_index, index].set(idx)``) scatters int64 ids
     into its int32 list, which JAX (0.10) warns "will result in an error" in a future release. The list is right (the
-    ids fit in int32); if a JAX release makes it an error, that jax-md path (small boxes, sparse lists, float64)
-    needs our own prune, as the dense list with a cell list has (:meth:`NeighborSearch._rebuild_dense`)."""
+    ids fit in int32); if a JAX release makes it an error, that jax-md path (a dense list in a box too small for a
+    cell list, float64) needs our own prune, as the dense list with a cell list has (:meth:`NeighborSearch._rebuild_dense`)."""
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="scatter inputs have incompatible types", category=FutureWarning)
         yield
