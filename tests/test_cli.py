@@ -35,6 +35,15 @@ def test_run_writes_outputs(tmp_path):
     stale = [out / "frames" / "frame_00009.npz", out / "frames" / "frame_00009.vtu", out / "frames" / "last_good.npz"]
     for path in stale + [out / "checkpoint.npz", out / "frames" / "notes.txt"]:
         path.write_text("earlier run")
+    (out / "summary.json").write_text(json.dumps({"scene": "dam_break", "method": "wcsph", "status": "ok"}))
+    # a folder of the user's own (no run's summary there) keeps every file
+    from vsph_jax.io import remove_run_outputs
+
+    own = tmp_path / "own"
+    (own / "frames").mkdir(parents=True)
+    for path in (own / "final.png", own / "summary.json", own / "frames" / "frame_00001.npz"):
+        path.write_text("the user's")
+    assert remove_run_outputs(own) == [] and all(p.read_text() == "the user's" for p in own.rglob("*") if p.is_file())
     r = _vsph("run", "dam_break", "--dx", "0.1", "--t-end", "0.1", "--out", str(out), "--no-progress",
               "--frame-interval", "0.05")
     assert r.returncode == 0, r.stderr

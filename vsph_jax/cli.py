@@ -38,7 +38,7 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--t-end", type=float, help="end time (s)")
     run.add_argument("--out", default=None, help="output folder (default runs/SCENE: the preset's name, a .toml file's "
                                                  "own name; or the --resume folder); a new run there replaces the "
-                                                 "frames, summary and PNG an earlier run left")
+                                                 "frames, summary and PNG an earlier run left (not other files)")
     run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                      help="override a scene field, e.g. --set viscosity=0.02 (repeatable)")
     run.add_argument("--dtype", default=None, choices=["float32", "float64"], help="default float32")

@@ -36,9 +36,17 @@ def check_output_dir(path) -> Path:
 def remove_run_outputs(out_dir) -> list[Path]:
     """Remove what an earlier run left in ``out_dir`` that a new run may not overwrite: its frames
     (``frames/frame_*.npz``, ``.vtu``: a longer run's beyond this one's last), ``frames/last_good.npz`` and
-    ``final.png`` (a failed new run writes no PNG), and ``summary.json``. Checkpoints (``checkpoint.npz``,
-    ``last_good_checkpoint.npz``) are kept: they are work a user may resume. Returns the removed paths."""
+    ``final.png`` (a failed new run writes no PNG), and ``summary.json``. Only in a folder whose ``summary.json`` is a
+    run's (it names its scene, method and status): a folder of the user's own (``--out ~/Desktop``) loses nothing.
+    Checkpoints (``checkpoint.npz``, ``last_good_checkpoint.npz``) are kept: they are work a user may resume. Returns
+    the removed paths."""
     out_dir = Path(out_dir)
+    try:
+        earlier = json.loads((out_dir / "summary.json").read_text())
+    except (OSError, ValueError):
+        return []
+    if not (isinstance(earlier, dict) and {"scene", "method", "status"} <= set(earlier)):
+        return []
     found = [out_dir / "final.png", out_dir / "summary.json", out_dir / "frames" / "last_good.npz"]
     found += sorted((out_dir / "frames").glob("frame_[0-9]*.npz")) + sorted((out_dir / "frames").glob("frame_[0-9]*.vtu"))
     removed = []
