@@ -603,7 +603,7 @@ def _measure_throughput(method: str, n: int, dim: int, steps: int, repeats: int,
         jax.block_until_ready(out[0].position)
         # per solve: one application for r0 = b - A x0, one per iteration, one for the true residual
         cg = _Counter.calls / steps - 2
-    n_total = setup.n_fluid + setup.n_wall
+    n_total = case["particles"]
     step_s = float(np.median(times)) / steps
     return {"method": method, "dimension": dim, "particles": n_total, "fluid": setup.n_fluid, "dtype": dtype,
             "steps_per_sample": steps, "samples": len(times), "sampled_s": float(np.sum(times)),
